@@ -55,7 +55,7 @@ class Intrinsics:
         return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float32)
 
     def scaled(self, width: int, height: int) -> Intrinsics:
-        """Intrinsics for the same camera resized to ``width × height`` (pixel centres at integers)."""
+        """Intrinsics of the same camera resized to ``width × height`` (centres at integers)."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(
             self.fx * sx,
