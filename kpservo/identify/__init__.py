@@ -1,0 +1,31 @@
+"""Configuration-space identification and input-map fitting (pure JAX; paper Section II-A)."""
+
+from kpservo.identify.configspace import (
+    DEFAULT_NOISE_FLOOR_R_RAD,
+    DEFAULT_NOISE_FLOOR_T_M,
+    DEFAULT_RATIO_THRESHOLD,
+    ConfigSpace,
+    discover_config_space,
+)
+from kpservo.identify.inputmap import (
+    InputMapFit,
+    analytic_input_map,
+    embed_input_map,
+    fit_input_map,
+    fit_input_map_masked,
+    fit_input_map_report,
+)
+
+__all__ = [
+    "DEFAULT_NOISE_FLOOR_R_RAD",
+    "DEFAULT_NOISE_FLOOR_T_M",
+    "DEFAULT_RATIO_THRESHOLD",
+    "ConfigSpace",
+    "InputMapFit",
+    "analytic_input_map",
+    "discover_config_space",
+    "embed_input_map",
+    "fit_input_map",
+    "fit_input_map_masked",
+    "fit_input_map_report",
+]

@@ -7,7 +7,9 @@ pixel centres at integers. Depth is float32 metres; 0 or NaN means no reading.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
+import cv2
 import numpy as np
 
 
@@ -120,3 +122,322 @@ def back_project(
     x = (u - intr.cx) / intr.fx * zs
     y = (v - intr.cy) / intr.fy * zs
     return np.stack([x, y, zs], axis=1).astype(np.float32), valid
+
+
+# --------------------------------------------------------------------------------------------
+# Depth sampling at (sub-pixel) keypoints
+# --------------------------------------------------------------------------------------------
+
+DEPTH_METHODS = ("nearest", "bilinear", "median")
+
+
+def valid_depth(z: np.ndarray, min_depth: float = 0.0, max_depth: float = np.inf) -> np.ndarray:
+    """Boolean mask of usable readings: finite and ``min_depth < z <= max_depth`` (metres)."""
+    z = np.asarray(z)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(z) & (z > max(min_depth, 0.0)) & (z <= max_depth)
+
+
+def sample_depth(
+    depth: np.ndarray,
+    uv: np.ndarray,
+    *,
+    method: str = "nearest",
+    window: int = 5,
+    min_depth: float = 0.0,
+    max_depth: float = np.inf,
+    edge_threshold: float | None = None,
+    min_valid_fraction: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depth at keypoints, with a validity mask.
+
+    Args:
+        depth: (H, W) float metres; 0, NaN, inf, ``<= min_depth`` or ``> max_depth`` = no reading.
+        uv: (N, 2) pixels (u = column, v = row), pixel centres at integers.
+        method: ``"nearest"`` (the pixel that contains uv), ``"bilinear"`` (the four
+            neighbours, all of which must be valid), or ``"median"`` (median of the valid depths
+            in a ``window × window`` patch centred on the nearest pixel).
+        window: odd patch size for ``"median"``, pixels.
+        min_depth, max_depth: usable range, metres.
+        edge_threshold: straddle rejection, relative: a sample whose neighbourhood (the four
+            bilinear neighbours, or the valid depths of the median window) spans more than
+            ``edge_threshold × z`` is rejected, since it lies across a depth discontinuity where
+            any single value may belong to the wrong surface. None disables the test (it never
+            applies to ``"nearest"``, which has no neighbourhood).
+        min_valid_fraction: ``"median"`` only: reject when fewer than this fraction of the
+            window's pixels hold a reading (holes and edges of the depth map).
+
+    Returns:
+        z: (N,) float32 metres, 0 where invalid.
+        valid: (N,) bool. False outside the image, at non-finite uv, on missing readings and
+            on rejected straddles.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got {depth.shape}")
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"uv must be (N, 2), got {uv.shape}")
+    if method not in DEPTH_METHODS:
+        raise ValueError(f"unknown depth sampling method {method!r}; use one of {DEPTH_METHODS}")
+    if method == "median" and (window < 1 or window % 2 == 0):
+        raise ValueError(f"window must be a positive odd number, got {window}")
+    if edge_threshold is not None and not edge_threshold > 0:
+        raise ValueError(f"edge_threshold must be positive or None, got {edge_threshold}")
+    h, w = depth.shape
+    n = uv.shape[0]
+    z_out = np.zeros(n, dtype=np.float32)
+    ok = np.all(np.isfinite(uv), axis=1)
+    u = np.where(ok, uv[:, 0], -1e9)
+    v = np.where(ok, uv[:, 1], -1e9)
+    # Pixel (i, j) covers [j - 0.5, j + 0.5) x [i - 0.5, i + 0.5): inside the image means
+    # -0.5 <= u < W - 0.5.
+    ok &= (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    d64 = depth.astype(np.float64, copy=False)
+    good = valid_depth(d64, min_depth, max_depth)
+
+    if method == "nearest":
+        j = np.clip(np.floor(u + 0.5).astype(np.int64), 0, w - 1)
+        i = np.clip(np.floor(v + 0.5).astype(np.int64), 0, h - 1)
+        ok &= good[i, j]
+        z = d64[i, j]
+    elif method == "bilinear":
+        uc = np.clip(u, 0.0, w - 1.0)
+        vc = np.clip(v, 0.0, h - 1.0)
+        j0 = np.clip(np.floor(uc).astype(np.int64), 0, max(w - 2, 0))
+        i0 = np.clip(np.floor(vc).astype(np.int64), 0, max(h - 2, 0))
+        j1 = np.minimum(j0 + 1, w - 1)
+        i1 = np.minimum(i0 + 1, h - 1)
+        a = np.clip(uc - j0, 0.0, 1.0)
+        b = np.clip(vc - i0, 0.0, 1.0)
+        corners = np.stack([d64[i0, j0], d64[i0, j1], d64[i1, j0], d64[i1, j1]], axis=1)
+        cgood = np.stack([good[i0, j0], good[i0, j1], good[i1, j0], good[i1, j1]], axis=1)
+        ok &= np.all(cgood, axis=1)
+        corners = np.where(cgood, corners, 0.0)
+        wts = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b], axis=1)
+        z = np.sum(wts * corners, axis=1)
+        if edge_threshold is not None:
+            spread = corners.max(axis=1) - corners.min(axis=1)
+            ok &= spread <= edge_threshold * z
+    else:
+        r = window // 2
+        jc = np.clip(np.floor(u + 0.5).astype(np.int64), 0, w - 1)
+        ic = np.clip(np.floor(v + 0.5).astype(np.int64), 0, h - 1)
+        off = np.arange(-r, r + 1)
+        ii = ic[:, None, None] + off[None, :, None]  # (N, win, 1)
+        jj = jc[:, None, None] + off[None, None, :]  # (N, 1, win)
+        inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
+        patch = d64[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)].reshape(n, -1)
+        pgood = (good[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)] & inside).reshape(n, -1)
+        frac = pgood.mean(axis=1) if n else np.zeros(0)
+        ok &= frac >= min_valid_fraction
+        ok &= pgood.any(axis=1)
+        masked = np.where(pgood, patch, np.nan)
+        # All-NaN rows (no valid reading in the window) are already invalid: silence NumPy.
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            z = np.nanmedian(masked, axis=1) if n else np.zeros(0)
+            if edge_threshold is not None and n:
+                spread = np.nanmax(masked, axis=1) - np.nanmin(masked, axis=1)
+                ok &= spread <= edge_threshold * z
+        z = np.where(ok, z, 0.0)
+
+    ok &= np.isfinite(z) & (z > 0)
+    z_out[ok] = z[ok]
+    return z_out, ok
+
+
+def frame_points(
+    frame: RGBDFrame, uv: np.ndarray, **sample_kwargs
+) -> tuple[np.ndarray, np.ndarray]:
+    """3-D points at keypoints of one RGB-D frame.
+
+    uv: (N, 2) pixels; ``sample_kwargs`` go to :func:`sample_depth`.
+    Returns (points (N, 3) float32 metres in the camera frame, valid (N,) bool); invalid
+    points are 0.
+    """
+    z, ok = sample_depth(frame.depth, uv, **sample_kwargs)
+    pts, ok2 = back_project(uv, z, frame.intrinsics)
+    ok = ok & ok2
+    pts[~ok] = 0.0
+    return pts, ok
+
+
+# --------------------------------------------------------------------------------------------
+# Colour/depth registration (for sensors whose depth is not aligned to colour)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthRegistration:
+    """Similarity map from depth pixels to colour pixels about the principal point c:
+
+        u_c = s · (u_d − c_x) + c_x + du,    v_c = s · (v_d − c_y) + c_y + dv.
+
+    It models an unregistered RGB-D pair (Kinect v1, 7-Scenes) whose colour camera has a
+    different focal length (ratio s = f_colour / f_depth) and a small principal-point offset;
+    the colour/depth baseline's parallax (f·b/z, a few pixels over the working range) is
+    absorbed in (du, dv) at the scene's typical depth. The identity is s = 1, du = dv = 0.
+
+    Attributes:
+        scale: s (dimensionless). du, dv: pixels.
+    """
+
+    scale: float = 1.0
+    du: float = 0.0
+    dv: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.scale > 0:
+            raise ValueError(f"registration scale must be positive, got {self.scale}")
+
+    @property
+    def is_identity(self) -> bool:
+        return self.scale == 1.0 and self.du == 0.0 and self.dv == 0.0
+
+    def colour_intrinsics(self, depth_intr: Intrinsics) -> Intrinsics:
+        """Intrinsics of the colour image implied by the depth camera's and this map."""
+        return Intrinsics(
+            depth_intr.fx * self.scale,
+            depth_intr.fy * self.scale,
+            depth_intr.cx + self.du,
+            depth_intr.cy + self.dv,
+            depth_intr.width,
+            depth_intr.height,
+        )
+
+    def depth_to_colour(self, uv_d: np.ndarray, intr: Intrinsics) -> np.ndarray:
+        """(N, 2) depth pixels -> (N, 2) colour pixels (float64)."""
+        uv = np.asarray(uv_d, np.float64)
+        c = np.array([intr.cx, intr.cy])
+        return self.scale * (uv - c) + c + np.array([self.du, self.dv])
+
+    def warp_depth(self, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
+        """Resample a (H, W) depth map onto the colour pixel grid (nearest neighbour: depth is
+        never interpolated across an edge). Pixels that map outside the depth image are 0."""
+        if self.is_identity:
+            return np.asarray(depth, np.float32)
+        h, w = depth.shape
+        uc, vc = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        ud = (uc - intr.cx - self.du) / self.scale + intr.cx
+        vd = (vc - intr.cy - self.dv) / self.scale + intr.cy
+        return cv2.remap(
+            np.asarray(depth, np.float32),
+            ud.astype(np.float32),
+            vd.astype(np.float32),
+            cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
+        )
+
+
+def depth_edges(depth: np.ndarray, rel_jump: float = 0.05) -> np.ndarray:
+    """(H, W) bool: occluding-contour pixels, i.e. the nearer pixel of every 4-neighbour pair
+    whose (valid) depths differ by more than ``rel_jump`` × the nearer depth. Jumps to missing
+    readings are not edges (their location is unreliable)."""
+    d = np.asarray(depth, np.float64)
+    ok = valid_depth(d)
+    e = np.zeros(d.shape, bool)
+    for axis in (0, 1):
+        a = d[:-1, :] if axis == 0 else d[:, :-1]
+        b = d[1:, :] if axis == 0 else d[:, 1:]
+        va = ok[:-1, :] if axis == 0 else ok[:, :-1]
+        vb = ok[1:, :] if axis == 0 else ok[:, 1:]
+        both = va & vb
+        near = np.minimum(a, b)
+        jump = both & (np.abs(a - b) > rel_jump * near)
+        a_near = jump & (a < b)
+        b_near = jump & (b <= a)
+        if axis == 0:
+            e[:-1, :] |= a_near
+            e[1:, :] |= b_near
+        else:
+            e[:, :-1] |= a_near
+            e[:, 1:] |= b_near
+    return e
+
+
+def estimate_depth_registration(
+    rgbs: list[np.ndarray],
+    depths: list[np.ndarray],
+    intr: Intrinsics,
+    *,
+    scale_range: tuple[float, float] = (0.8, 1.2),
+    shift_range_px: float = 40.0,
+    truncate_px: float = 10.0,
+    max_edge_points: int = 20000,
+    seed: int = 0,
+) -> tuple[DepthRegistration, dict]:
+    """Fit a DepthRegistration by aligning depth edges to colour edges (chamfer matching).
+
+    The occluding contours of the depth map must fall on intensity edges of the colour image
+    (Canny); the cost is the mean truncated distance from each mapped depth-edge pixel to the
+    nearest colour edge (distance transform), summed over the given frames. Grid search over
+    (s, du, dv), coarse (0.02, 4 px) then fine (0.005, 1 px) around the best. No ground truth
+    is used: this is self-calibration from the sequence's own frames.
+
+    Args:
+        rgbs: list of (H, W, 3) uint8; depths: list of (H, W) metres (same frames).
+        intr: intrinsics the depth maps come with (the map is about its principal point).
+        scale_range, shift_range_px: search box.
+        truncate_px: distances are clipped here, so colour texture absent from depth costs
+            no more than a constant.
+        max_edge_points: per frame, a seeded random subset of depth-edge pixels.
+
+    Returns:
+        (registration, info) with info = {"cost": best cost (px), "cost_identity": cost at
+        the identity (px), "num_edge_points": ...}.
+    """
+    if len(rgbs) != len(depths) or not rgbs:
+        raise ValueError("need the same positive number of colour and depth images")
+    rng = np.random.default_rng(seed)
+    data = []
+    for rgb, depth in zip(rgbs, depths):
+        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+        gray = cv2.GaussianBlur(gray, (5, 5), 1.0)
+        med = float(np.median(gray))
+        edges = cv2.Canny(gray, 0.66 * med, 1.33 * med) > 0
+        dt = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5)
+        dt = np.minimum(dt, truncate_px).astype(np.float32)
+        vv, uu = np.nonzero(depth_edges(depth))
+        if len(uu) > max_edge_points:
+            pick = rng.choice(len(uu), max_edge_points, replace=False)
+            uu, vv = uu[pick], vv[pick]
+        data.append((dt, uu.astype(np.float64) - intr.cx, vv.astype(np.float64) - intr.cy))
+    n_pts = int(sum(len(d[1]) for d in data))
+    if n_pts < 100:
+        raise ValueError(f"too few depth edges ({n_pts}) to estimate a registration")
+    h, w = data[0][0].shape
+
+    def cost(s: float, du: float, dv: float) -> float:
+        tot, cnt = 0.0, 0
+        for dt, x, y in data:
+            u = np.rint(s * x + intr.cx + du).astype(np.int64)
+            v = np.rint(s * y + intr.cy + dv).astype(np.int64)
+            ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            # Points that leave the image cost the truncation (no free lunch for shrinking).
+            tot += float(dt[v[ok], u[ok]].sum()) + truncate_px * float((~ok).sum())
+            cnt += len(u)
+        return tot / max(cnt, 1)
+
+    def search(ss, dus, dvs):
+        best = (np.inf, 1.0, 0.0, 0.0)
+        for s in ss:
+            for du in dus:
+                for dv in dvs:
+                    c = cost(s, du, dv)
+                    if c < best[0]:
+                        best = (c, float(s), float(du), float(dv))
+        return best
+
+    lo, hi = scale_range
+    r = shift_range_px
+    c0, s0, du0, dv0 = search(np.arange(lo, hi + 1e-9, 0.02), np.arange(-r, r + 1e-9, 4.0),
+                              np.arange(-r, r + 1e-9, 4.0))  # fmt: skip
+    c1, s1, du1, dv1 = search(
+        np.arange(s0 - 0.02, s0 + 0.02 + 1e-9, 0.005),
+        np.arange(du0 - 4, du0 + 4 + 1e-9, 1.0),
+        np.arange(dv0 - 4, dv0 + 4 + 1e-9, 1.0),
+    )
+    info = {"cost": c1, "cost_identity": cost(1.0, 0.0, 0.0), "num_edge_points": n_pts}
+    return DepthRegistration(round(s1, 4), du1, dv1), info

@@ -1,0 +1,271 @@
+"""Crash-safe recording of a run into a folder, readable back by :class:`ReplaySource`.
+
+Layout (format ``kpservo-recording``, version 1)::
+
+    RUN/manifest.json     format, version, num_frames, complete, rgb_format, depth_scale_m, meta
+    RUN/intrinsics.json   fx, fy, cx, cy, width, height of the colour camera
+    RUN/frames.jsonl      one line per frame: index, timestamp, rgb, depth (relative paths), crc32s
+    RUN/commands.jsonl    one line per command: index, timestamp, u, dt, frame (last frame index)
+    RUN/rgb/NNNNNN.png    (or .jpg) colour, RGB
+    RUN/depth/NNNNNN.png  uint16 millimetres, 0 = no reading
+
+Why it survives SIGKILL: each image is written to a temporary name, fsync'd and renamed into
+place *before* its line is appended to ``frames.jsonl`` (flushed + fsync'd), so every complete
+line names files that are whole; a kill can only leave an unreferenced image or a last line
+without its newline, both of which the reader ignores. The manifest is rewritten atomically
+(temporary file + ``os.replace``) after every frame and marked ``complete`` on close, so a
+reader can tell a finished run from a killed one; the line files, not the manifest counter,
+are the record of what landed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from kpservo.vision.camera import Intrinsics, RGBDFrame
+
+FORMAT = "kpservo-recording"
+VERSION = 1
+DEPTH_SCALE_M = 0.001  # one depth count = 1 mm
+MAX_DEPTH_M = 65.535  # beyond uint16 millimetres: stored as 0 (no reading)
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) float metres -> (H, W) uint16 millimetres; 0/NaN/inf/negative/too far -> 0."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0) & (d <= MAX_DEPTH_M)
+    return np.where(ok, np.rint(np.where(ok, d, 0.0) / DEPTH_SCALE_M), 0).astype(np.uint16)
+
+
+def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 millimetres -> (H, W) float32 metres (0 stays 0 = no reading)."""
+    return (np.asarray(depth_mm).astype(np.float32) * np.float32(DEPTH_SCALE_M)).astype(np.float32)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _encode(ext: str, img: np.ndarray, params: list[int]) -> bytes:
+    ok, buf = cv2.imencode(ext, img, params)
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode a {img.shape} {img.dtype} image as {ext}")
+    return buf.tobytes()
+
+
+class Recorder:
+    """Writes frames and commands of one run into ``path`` (created; must be new or empty).
+
+    Args:
+        path: the run folder.
+        intrinsics: of the colour camera; every frame must match it.
+        rgb_format: ``"png"`` (lossless, default) or ``"jpg"``.
+        jpeg_quality: 0–100, for ``"jpg"``.
+        meta: JSON-serialisable extras stored in the manifest (robot, mode, seed, ...).
+        fsync: fsync every file (off only for throw-away recordings; crash safety needs it).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        intrinsics: Intrinsics,
+        *,
+        rgb_format: str = "png",
+        jpeg_quality: int = 95,
+        meta: dict[str, Any] | None = None,
+        fsync: bool = True,
+    ) -> None:
+        if rgb_format not in ("png", "jpg"):
+            raise ValueError(f"rgb_format must be 'png' or 'jpg', got {rgb_format!r}")
+        self.path = Path(path)
+        if self.path.exists() and any(self.path.iterdir()):
+            raise FileExistsError(f"recording folder {self.path} exists and is not empty")
+        (self.path / "rgb").mkdir(parents=True, exist_ok=True)
+        (self.path / "depth").mkdir(exist_ok=True)
+        self.intrinsics = intrinsics
+        self.rgb_format = rgb_format
+        self._rgb_params = (
+            [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if rgb_format == "jpg" else []
+        )
+        self.meta = dict(meta or {})
+        self._fsync = fsync
+        self.num_frames = 0
+        self.num_commands = 0
+        self._closed = False
+        intr = {k: getattr(intrinsics, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
+        _write_atomic(self.path / "intrinsics.json", json.dumps(intr, indent=1).encode())
+        self._frames = open(self.path / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self._commands = open(self.path / "commands.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self._created = time.time()
+        self._write_manifest(complete=False)
+        if fsync:
+            _fsync_dir(self.path)
+
+    # -- writing --------------------------------------------------------------------------
+    def add_frame(self, frame: RGBDFrame) -> int:
+        """Store one frame; returns its index in the recording. Durable when it returns."""
+        self._check_open()
+        if frame.intrinsics != self.intrinsics:
+            raise ValueError(
+                f"frame intrinsics {frame.intrinsics} differ from the recording's {self.intrinsics}"
+            )
+        i = self.num_frames
+        rgb_rel = f"rgb/{i:06d}.{self.rgb_format}"
+        depth_rel = f"depth/{i:06d}.png"
+        rgb_bytes = _encode(f".{self.rgb_format}", frame.rgb[..., ::-1], self._rgb_params)
+        depth_bytes = _encode(".png", depth_to_mm(frame.depth), [])
+        self._put(self.path / rgb_rel, rgb_bytes)
+        self._put(self.path / depth_rel, depth_bytes)
+        line = {
+            "index": i,
+            "timestamp": float(frame.timestamp),
+            "source_index": int(frame.index),
+            "rgb": rgb_rel,
+            "depth": depth_rel,
+            "rgb_crc32": zlib.crc32(rgb_bytes),
+            "depth_crc32": zlib.crc32(depth_bytes),
+        }
+        self._append(self._frames, line)
+        self.num_frames = i + 1
+        self._write_manifest(complete=False)
+        return i
+
+    def add_command(
+        self, u: np.ndarray, dt: float, timestamp: float | None = None, kind: str = "apply"
+    ) -> None:
+        """Store one actuator command ``u`` (applied for ``dt`` s) at ``timestamp`` (monotonic).
+
+        ``kind`` is ``"apply"`` or ``"stop"``.
+        """
+        self._check_open()
+        u = np.asarray(u, dtype=np.float64).reshape(-1)
+        line = {
+            "index": self.num_commands,
+            "timestamp": time.monotonic() if timestamp is None else float(timestamp),
+            "u": [float(x) for x in u],
+            "dt": float(dt),
+            "kind": kind,
+            "frame": self.num_frames - 1,
+        }
+        self._append(self._commands, line)
+        self.num_commands += 1
+
+    def close(self, **final_meta: Any) -> None:
+        """Mark the recording complete (extra ``final_meta`` lands in the manifest's meta)."""
+        if self._closed:
+            return
+        self.meta.update(final_meta)
+        self._frames.close()
+        self._commands.close()
+        self._write_manifest(complete=True)
+        self._closed = True
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(**({"ended_by": exc_type.__name__} if exc_type is not None else {}))
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # -- internals ------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"recording {self.path} is closed")
+
+    def _put(self, path: Path, data: bytes) -> None:
+        if self._fsync:
+            _write_atomic(path, data)
+        else:
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+
+    def _append(self, f, record: dict) -> None:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        if self._fsync:
+            os.fsync(f.fileno())
+
+    def _write_manifest(self, complete: bool) -> None:
+        manifest = {
+            "format": FORMAT,
+            "version": VERSION,
+            "created_unix": self._created,
+            "complete": complete,
+            "num_frames": self.num_frames,
+            "num_commands": self.num_commands,
+            "rgb_format": self.rgb_format,
+            "depth_scale_m": DEPTH_SCALE_M,
+            "meta": self.meta,
+        }
+        _write_atomic(self.path / "manifest.json", json.dumps(manifest, indent=1).encode())
+
+
+class RecordingSource:
+    """An RGBDSource that records every frame it passes on (``recorder`` closed with it)."""
+
+    def __init__(self, source: Any, recorder: Recorder) -> None:
+        self.source = source
+        self.recorder = recorder
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self.source.intrinsics
+
+    def capture(self) -> RGBDFrame:
+        frame = self.source.capture()
+        self.recorder.add_frame(frame)
+        return frame
+
+    def close(self) -> None:
+        try:
+            self.recorder.close()
+        finally:
+            self.source.close()
+
+
+class RecordingActuator:
+    """An Actuator that records every command before passing it on."""
+
+    def __init__(self, actuator: Any, recorder: Recorder) -> None:
+        self.actuator = actuator
+        self.recorder = recorder
+
+    @property
+    def num_inputs(self) -> int:
+        return self.actuator.num_inputs
+
+    def apply(self, u: np.ndarray, dt: float) -> None:
+        self.recorder.add_command(u, dt)
+        self.actuator.apply(u, dt)
+
+    def stop(self) -> None:
+        try:
+            self.actuator.stop()
+        finally:
+            if not self.recorder.closed:
+                self.recorder.add_command(np.zeros(self.num_inputs), 0.0, kind="stop")

@@ -1,0 +1,213 @@
+"""Replay a folder written by :class:`~kpservo.hardware.recording.Recorder` as an RGBDSource.
+
+Opening validates the whole recording: the manifest and intrinsics parse, every line of
+``frames.jsonl`` parses, and every image it names exists with the CRC32 that was recorded (so
+truncated or altered files are found before the first frame, not half-way through a run). A
+recording whose manifest says ``complete: false`` is the record of a killed run: its last line
+may lack its newline and is then dropped, and it replays up to its last complete frame. A
+*complete* recording with such a line, or with fewer frames than its manifest counts, is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from kpservo.hardware.recording import FORMAT, VERSION, mm_to_depth
+from kpservo.vision.camera import Intrinsics, RGBDFrame
+
+
+class RecordingError(ValueError):
+    """A recording folder that cannot be replayed; the message names the file and the problem."""
+
+
+class EndOfRecording(EOFError):
+    """``capture()`` past the last frame of a non-looping replay."""
+
+
+def _read_json(path: Path) -> Any:
+    if not path.is_file():
+        raise RecordingError(f"{path}: missing")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RecordingError(f"{path}: not valid JSON ({e})") from e
+
+
+def read_jsonl(path: Path, *, allow_partial_tail: bool) -> tuple[list[dict], bool]:
+    """Lines of a JSON-lines file -> (records, had_partial_tail).
+
+    A last line without its newline is what a kill mid-append leaves: dropped when
+    ``allow_partial_tail``, an error otherwise. Any other bad line is an error naming its number.
+    """
+    if not path.is_file():
+        raise RecordingError(f"{path}: missing")
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    tail = lines.pop()  # b"" when the file ends with a newline
+    records = []
+    for n, raw in enumerate(lines, start=1):
+        try:
+            rec = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise RecordingError(f"{path}: line {n} is not valid JSON ({e})") from e
+        if not isinstance(rec, dict):
+            raise RecordingError(f"{path}: line {n} is not a JSON object")
+        records.append(rec)
+    if tail and not allow_partial_tail:
+        raise RecordingError(
+            f"{path}: truncated: line {len(lines) + 1} has no newline, although the manifest "
+            "says the recording is complete"
+        )
+    return records, bool(tail)
+
+
+class ReplaySource:
+    """A recorded run as an :class:`~kpservo.pipeline.protocols.RGBDSource`.
+
+    Args:
+        path: the run folder.
+        loop: start again after the last frame (timestamps keep increasing by one period
+            per frame); otherwise ``capture()`` past the end raises :class:`EndOfRecording`.
+        verify: check every image's CRC32 on opening (cheap; off only for huge recordings).
+
+    Attributes:
+        frames_meta: the parsed ``frames.jsonl`` records, one per replayable frame.
+        commands: the parsed ``commands.jsonl`` records (a killed run's partial tail dropped).
+        complete: False for the recording of a killed run.
+        manifest: the parsed manifest.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, loop: bool = False, verify: bool = True):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise RecordingError(f"{self.path}: not a recording folder (no such directory)")
+        mpath = self.path / "manifest.json"
+        m = _read_json(mpath)
+        if not isinstance(m, dict) or m.get("format") != FORMAT:
+            raise RecordingError(f"{mpath}: not a {FORMAT} manifest")
+        if m.get("version") != VERSION:
+            raise RecordingError(f"{mpath}: version {m.get('version')!r}, expected {VERSION}")
+        for key in ("complete", "num_frames"):
+            if key not in m:
+                raise RecordingError(f"{mpath}: no {key!r} field")
+        self.manifest = m
+        self.complete = bool(m["complete"])
+        self._intrinsics = self._read_intrinsics(self.path / "intrinsics.json")
+        fpath = self.path / "frames.jsonl"
+        frames, _ = read_jsonl(fpath, allow_partial_tail=not self.complete)
+        self.commands, _ = read_jsonl(
+            self.path / "commands.jsonl", allow_partial_tail=not self.complete
+        )
+        n_manifest = int(m["num_frames"])
+        # A kill between the line append and the manifest update leaves one line more; never less.
+        if len(frames) < n_manifest or (self.complete and len(frames) != n_manifest):
+            raise RecordingError(
+                f"{fpath}: truncated: {len(frames)} frame lines, manifest counts {n_manifest}"
+            )
+        for n, rec in enumerate(frames):
+            missing = {"index", "timestamp", "rgb", "depth"} - rec.keys()
+            if missing:
+                raise RecordingError(f"{fpath}: line {n + 1} lacks {sorted(missing)}")
+            if rec["index"] != n:
+                raise RecordingError(f"{fpath}: line {n + 1} has index {rec['index']}, not {n}")
+            if verify:
+                for key in ("rgb", "depth"):
+                    self._check_file(rec, key)
+        if not frames:
+            raise RecordingError(f"{fpath}: the recording holds no complete frame")
+        self.frames_meta = frames
+        self.loop = loop
+        self._next = 0
+        ts = [float(r["timestamp"]) for r in frames]
+        self._period = (ts[-1] - ts[0]) / (len(ts) - 1) if len(ts) > 1 else 0.0
+        self._span = ts[-1] - ts[0] + self._period
+
+    # -- RGBDSource -----------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._intrinsics
+
+    def capture(self) -> RGBDFrame:
+        """The next frame; raises EndOfRecording after the last one unless ``loop``."""
+        n = len(self.frames_meta)
+        if self._next >= n and not self.loop:
+            raise EndOfRecording(f"{self.path}: end of recording after {n} frames")
+        lap, i = divmod(self._next, n)
+        frame = self.frame(i)
+        self._next += 1
+        if lap:
+            frame = RGBDFrame(
+                frame.rgb,
+                frame.depth,
+                frame.intrinsics,
+                frame.timestamp + lap * self._span,
+                lap * n + i,
+            )
+        return frame
+
+    def close(self) -> None:
+        pass
+
+    # -- extras ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.frames_meta)
+
+    def __iter__(self):
+        """Frames from the current position to the end (one lap, even when looping)."""
+        while self._next < len(self.frames_meta):
+            yield self.capture()
+
+    def rewind(self) -> None:
+        self._next = 0
+
+    def frame(self, i: int) -> RGBDFrame:
+        """Frame ``i`` (0-based) of the recording, decoded."""
+        rec = self.frames_meta[i]
+        h, w = self._intrinsics.height, self._intrinsics.width
+        bgr = self._imread(rec, "rgb", cv2.IMREAD_COLOR)
+        dmm = self._imread(rec, "depth", cv2.IMREAD_UNCHANGED)
+        if bgr.shape != (h, w, 3) or bgr.dtype != np.uint8:
+            raise RecordingError(f"{self.path / rec['rgb']}: {bgr.shape} {bgr.dtype}, not ({h}, {w}, 3) uint8")
+        if dmm.shape != (h, w) or dmm.dtype != np.uint16:
+            raise RecordingError(f"{self.path / rec['depth']}: {dmm.shape} {dmm.dtype}, not ({h}, {w}) uint16")
+        return RGBDFrame(
+            np.ascontiguousarray(bgr[..., ::-1]),
+            mm_to_depth(dmm),
+            self._intrinsics,
+            float(rec["timestamp"]),
+            int(rec["index"]),
+        )
+
+    # -- internals ------------------------------------------------------------------------
+    def _read_intrinsics(self, path: Path) -> Intrinsics:
+        d = _read_json(path)
+        try:
+            return Intrinsics(
+                float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                int(d["width"]), int(d["height"]),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise RecordingError(f"{path}: bad intrinsics ({e})") from e
+
+    def _check_file(self, rec: dict, key: str) -> None:
+        p = self.path / rec[key]
+        if not p.is_file():
+            raise RecordingError(f"{p}: missing (frame {rec['index']})")
+        crc = rec.get(f"{key}_crc32")
+        if crc is not None and zlib.crc32(p.read_bytes()) != crc:
+            raise RecordingError(f"{p}: corrupt (CRC32 differs from the one recorded)")
+
+    def _imread(self, rec: dict, key: str, flags: int) -> np.ndarray:
+        p = self.path / rec[key]
+        buf = np.fromfile(p, dtype=np.uint8) if p.is_file() else None
+        img = None if buf is None or buf.size == 0 else cv2.imdecode(buf, flags)
+        if img is None:
+            raise RecordingError(f"{p}: missing or not a decodable image (frame {rec['index']})")
+        return img

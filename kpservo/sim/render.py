@@ -1,0 +1,339 @@
+"""RGB-D rendering of a MuJoCo scene, procedural textures, and the depth-noise model.
+
+``RGBDRenderer`` renders colour and depth in ONE OpenGL pass (``mjr_render`` then
+``mjr_readPixels`` of both buffers), which halves the cost of ``mujoco.Renderer`` (that one
+renders again for depth). Depth is converted from MuJoCo's reversed-Z buffer to metric
+z-depth (distance along the optical axis, OpenCV ``z``), float64 on the way, float32 out.
+
+Textures are generated from a seed with NumPy/OpenCV drawing (deterministic), encoded to PNG
+in memory and handed to MuJoCo through the ``assets`` dict of ``MjModel.from_xml_string``:
+no files are written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import string
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cv2  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+# --------------------------------------------------------------------------------------------
+# Procedural textures
+# --------------------------------------------------------------------------------------------
+
+
+def _value_noise(rng: np.random.Generator, size: int, octaves: int, base_cells: int) -> np.ndarray:
+    """(size, size, 3) float32 in [0, 1]: sum of bicubically upsampled random grids (fBm)."""
+    out = np.zeros((size, size, 3), np.float32)
+    amp, total = 1.0, 0.0
+    for o in range(octaves):
+        cells = base_cells * 2**o
+        grid = rng.random((cells, cells, 3)).astype(np.float32)
+        out += amp * cv2.resize(grid, (size, size), interpolation=cv2.INTER_CUBIC)
+        total += amp
+        amp *= 0.5
+    return np.clip(out / total, 0.0, 1.0)
+
+
+def _random_colour(rng: np.random.Generator, saturated: bool) -> tuple[int, int, int]:
+    if saturated:
+        hsv = np.array(
+            [[[rng.integers(0, 180), rng.integers(150, 256), rng.integers(60, 256)]]], np.uint8
+        )
+        return tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
+    g = int(rng.integers(0, 256))
+    return (g, g, g)
+
+
+def procedural_texture(
+    seed: int, size: int = 512, style: str = "body", texel_m: float = 0.0004
+) -> np.ndarray:
+    """A rich, non-repeating RGB texture: (size, size, 3) uint8.
+
+    Feature sizes are physical (``texel_m`` metres per texel), so they suit the camera however
+    big the texture. ``style="body"``: dense saturated shapes and glyphs, 3-20 mm across, on
+    coloured fBm noise (corners and blobs at several scales, so LK, SIFT and XFeat all find
+    keypoints). ``style="background"``: a dull, low-contrast granite-like pattern, 5-40 mm
+    speckles, so the body stands out while the background still has texture as a real table
+    does. Same seed and style, same texture (OpenCV drawing is deterministic).
+    """
+    if style not in ("body", "background"):
+        raise ValueError(f"unknown texture style {style!r} (expected 'body' or 'background')")
+    if size < 16:
+        raise ValueError(f"texture size must be >= 16 px, got {size}")
+    if not texel_m > 0:
+        raise ValueError(f"texel_m must be positive, got {texel_m}")
+    body = style == "body"
+    rng = np.random.default_rng([int(seed), 0 if body else 1, 0x7E57])
+    extent_m = size * texel_m
+    base_cells = max(2, int(round(extent_m / (0.05 if body else 0.25))))
+    base = _value_noise(rng, size, octaves=4, base_cells=base_cells)
+    if body:
+        img = (50 + 150 * base).astype(np.uint8)
+        r_lo, r_hi, per_m2, sat_p = 0.0015, 0.010, 9000.0, 0.85
+    else:
+        tint = rng.uniform(0.75, 1.0, size=3).astype(np.float32)
+        grey = base.mean(axis=2, keepdims=True)
+        img = (70 + 90 * (0.8 * grey + 0.2 * base) * tint).astype(np.uint8)
+        r_lo, r_hi, per_m2, sat_p = 0.0025, 0.02, 900.0, 0.0
+    img = np.ascontiguousarray(img)
+    n_shapes = int(per_m2 * extent_m**2)
+    for _ in range(n_shapes):
+        if body:
+            colour = _random_colour(rng, saturated=rng.random() < sat_p)
+        else:  # greys near the base level: low contrast
+            g = int(np.clip(rng.normal(115, 35), 30, 220))
+            colour = (g, int(np.clip(g + rng.normal(0, 6), 0, 255)), g)
+        r = float(np.exp(rng.uniform(np.log(r_lo), np.log(r_hi)))) / texel_m
+        cx, cy = (int(v) for v in rng.integers(0, size, 2))
+        kind = rng.integers(0, 5) if body else rng.integers(0, 3)
+        if kind == 0:
+            cv2.circle(img, (cx, cy), max(1, int(r)), colour, -1, cv2.LINE_AA)
+        elif kind == 1:
+            axes = (max(1, int(r)), max(1, int(r * rng.uniform(0.3, 1.0))))
+            angle = float(rng.uniform(0, 180))
+            cv2.ellipse(img, (cx, cy), axes, angle, 0, 360, colour, -1, cv2.LINE_AA)
+        elif kind == 2:
+            k = int(rng.integers(3, 6))
+            pts = (np.array([cx, cy]) + rng.normal(0, r, size=(k, 2))).astype(np.int32)
+            cv2.fillPoly(img, [pts], colour, cv2.LINE_AA)
+        elif kind == 3:
+            p2 = (int(cx + rng.normal(0, 3 * r)), int(cy + rng.normal(0, 3 * r)))
+            cv2.line(img, (cx, cy), p2, colour, max(1, int(r / 3)), cv2.LINE_AA)
+        else:
+            text = "".join(rng.choice(list(string.ascii_letters + string.digits), 2))
+            scale = max(0.3, r / 12.0)
+            font = int(rng.integers(0, 8))
+            cv2.putText(
+                img, text, (cx, cy), font, scale, colour, max(1, int(scale * 2)), cv2.LINE_AA
+            )
+    return img
+
+
+@functools.lru_cache(maxsize=32)
+def _png_cached(seed: int, size: int, style: str, texel_m: float) -> bytes:
+    ok, buf = cv2.imencode(".png", procedural_texture(seed, size, style, texel_m)[:, :, ::-1])
+    assert ok
+    return buf.tobytes()
+
+
+def texture_png(seed: int, size: int, style: str, texel_m: float) -> bytes:
+    """PNG bytes of ``procedural_texture(seed, size, style, texel_m)`` (cached per process)."""
+    return _png_cached(int(seed), int(size), str(style), float(texel_m))
+
+
+def load_texture_file(path: str | os.PathLike) -> bytes:
+    """PNG bytes of an image file for use as a MuJoCo texture. Raises ValueError with the path
+    when the file is missing or is not a readable image."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"texture file not found: {p}")
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"texture file is not a readable image: {p}")
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+# --------------------------------------------------------------------------------------------
+# Depth noise
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthNoise:
+    """Depth-noise model applied to rendered metric depth (pixel level, NumPy).
+
+    Attributes:
+        sigma_rel: standard deviation as a fraction of z (0.02 = 2 %, the OAK-D figure the
+            paper quotes); 0 turns noise off.
+        kind: "iid" (independent per pixel) or "correlated" (stereo-like: a Gaussian-smoothed
+            white field, renormalised to unit std, so neighbouring pixels share their error).
+        corr_px: smoothing length (Gaussian sigma, pixels) of the correlated field.
+        hole_rate: fraction of pixels without a reading (set to 0), drawn as blobs of
+            ``hole_px`` radius (stereo holes come in patches, not single pixels).
+        hole_px: typical hole radius, pixels.
+    """
+
+    sigma_rel: float = 0.02
+    kind: str = "iid"
+    corr_px: float = 8.0
+    hole_rate: float = 0.0
+    hole_px: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("iid", "correlated"):
+            raise ValueError(f"DepthNoise.kind must be 'iid' or 'correlated', got {self.kind!r}")
+        if not (self.sigma_rel >= 0):
+            raise ValueError(f"DepthNoise.sigma_rel must be >= 0, got {self.sigma_rel}")
+        if not (0 <= self.hole_rate < 1):
+            raise ValueError(f"DepthNoise.hole_rate must be in [0, 1), got {self.hole_rate}")
+        if self.kind == "correlated" and not self.corr_px > 0:
+            raise ValueError(f"DepthNoise.corr_px must be > 0, got {self.corr_px}")
+
+
+def apply_depth_noise(depth: np.ndarray, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
+    """depth: (H, W) float32 metres (0 = no reading) -> noisy copy, (H, W) float32.
+
+    ``z' = z (1 + sigma_rel * e)`` with e ~ N(0, 1) i.i.d. or spatially correlated; holes set
+    to 0. Pixels without a reading stay 0.
+    """
+    z = np.asarray(depth, dtype=np.float32)
+    h, w = z.shape
+    out = z.copy()
+    if noise.sigma_rel > 0:
+        e = rng.standard_normal((h, w), dtype=np.float32)
+        if noise.kind == "correlated":
+            e = cv2.GaussianBlur(e, (0, 0), noise.corr_px, borderType=cv2.BORDER_REFLECT)
+            e /= max(float(e.std()), 1e-12)
+        out = z * (1.0 + np.float32(noise.sigma_rel) * e)
+    if noise.hole_rate > 0:
+        # Blob holes: threshold a smoothed field at the quantile that gives hole_rate.
+        f = cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), noise.hole_px)
+        out[f > np.quantile(f, 1.0 - noise.hole_rate)] = 0.0
+    out[~(z > 0)] = 0.0
+    return out.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Renderer
+# --------------------------------------------------------------------------------------------
+
+
+def reversed_z_to_metric(buf: np.ndarray, near: float, far: float) -> np.ndarray:
+    """MuJoCo's depth buffer (reversed Z: 1 at near, 0 at far) -> z-depth, metres.
+
+    For the perspective projection with reversed Z the buffer value is
+    b = n (f - z) / (z (f - n)), hence z = f n / ((f - n) b + n) (the same inversion as
+    mujoco.Renderer; OpenGL glFrustum, Khronos reference page). Computed in float64.
+    """
+    b = np.asarray(buf, dtype=np.float64)
+    n, f = float(near), float(far)
+    return (f * n / ((f - n) * b + n)).astype(np.float32)
+
+
+def _gl_context(width: int, height: int):
+    """An offscreen GL context for the backend named by MUJOCO_GL (default EGL), chosen here
+    rather than through ``mujoco.GLContext``, which is fixed when mujoco is first imported
+    (possibly before MUJOCO_GL was set)."""
+    backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    if backend == "egl":
+        from mujoco.egl import GLContext
+    elif backend == "osmesa":
+        from mujoco.osmesa import GLContext
+    else:
+        GLContext = mujoco.GLContext
+    return GLContext(width, height)
+
+
+class RGBDRenderer:
+    """Offscreen renderer of one MuJoCo camera: RGB and metric depth from one pass.
+
+    Args:
+        model: the MjModel (its ``vis.global_.offwidth/offheight`` must fit the image).
+        width, height: image size, pixels.
+        samples: multisample anti-aliasing samples for RGB (None keeps the model's setting);
+            0 gives aliased, exactly rasterised edges (pixel centre inside <=> covered).
+
+    Row 0 of every output is the top of the image (OpenGL's bottom-up rows are flipped).
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, width: int, height: int, samples: int | None = None
+    ) -> None:
+        self._gl = None
+        self._ctx = None
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(
+                f"image {width}x{height} exceeds the model's offscreen buffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
+            )
+        self.model = model
+        self.width, self.height = int(width), int(height)
+        self._scene = mujoco.MjvScene(model, maxgeom=1000)
+        self._option = mujoco.MjvOption()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
+        self._gl = _gl_context(self.width, self.height)
+        self._gl.make_current()
+        saved = int(model.vis.quality.offsamples)
+        if samples is not None:
+            model.vis.quality.offsamples = int(samples)
+        try:
+            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        finally:
+            model.vis.quality.offsamples = saved
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._rgb = np.empty((self.height, self.width, 3), np.uint8)
+        self._depth = np.empty((self.height, self.width), np.float32)
+        self.near = float(model.vis.map.znear * model.stat.extent)
+        self.far = float(model.vis.map.zfar * model.stat.extent)
+
+    def _draw(self, data: mujoco.MjData, camera_id: int, segmentation: bool) -> None:
+        if self._ctx is None:
+            raise RuntimeError("renderer is closed")
+        self._gl.make_current()
+        self._cam.fixedcamid = int(camera_id)
+        mujoco.mjv_updateScene(
+            self.model,
+            data,
+            self._option,
+            None,
+            self._cam,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
+        )
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segmentation
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segmentation
+        mujoco.mjr_render(self._rect, self._scene, self._ctx)
+
+    def render(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """-> (rgb (H, W, 3) uint8, depth (H, W) float32 metres z-depth; 0 where nothing
+        was drawn closer than the far plane)."""
+        self._draw(data, camera_id, segmentation=False)
+        mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
+        rgb = np.flipud(self._rgb).copy()
+        buf = np.flipud(self._depth)
+        depth = reversed_z_to_metric(buf, self.near, self.far)
+        depth[buf <= 0.0] = 0.0  # far plane / nothing drawn: no reading
+        return rgb, depth
+
+    def render_segmentation(self, data: mujoco.MjData, camera_id: int) -> np.ndarray:
+        """-> (H, W) int32 geom id per pixel, -1 where no geom was drawn. Exact only when the
+        renderer was built with ``samples=0`` (anti-aliasing blends id colours at edges)."""
+        self._draw(data, camera_id, segmentation=True)
+        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        img = np.flipud(self._rgb).astype(np.int64)
+        segid = img[..., 0] + img[..., 1] * 256 + img[..., 2] * 65536  # 0 = background
+        lut = np.full(self._scene.ngeom + 2, -1, np.int64)
+        for i in range(self._scene.ngeom):
+            g = self._scene.geoms[i]
+            if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                lut[g.segid + 1] = g.objid
+        segid = np.where(segid < lut.size, segid, 0)
+        return lut[segid].astype(np.int32)
+
+    def close(self) -> None:
+        """Free the GL resources (safe to call twice)."""
+        if self._ctx is not None:
+            self._ctx.free()
+            self._ctx = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
+        try:
+            self.close()
+        except Exception:
+            pass
