@@ -11,8 +11,8 @@ reflection-safe (det R = +1 always):
   plain elementwise jnp arithmetic; the dominant eigenvector is the column of the result with
   the largest diagonal. Branch-free, no solver call, finite gradients (also at the identity),
   fuses into the surrounding kernel on GPU. Accuracy: error ~ r^(2^k) with
-  r = (λ₂ + c)/(λ₁ + c); at k = 10 this is below float32 resolution except for nearly
-  collinear data (which ``ok`` flags anyway).
+  r = (λ₂ + c)/(λ₁ + c); at k = 20 this is below float32 resolution unless the data are so
+  close to collinear that eigh is no better (float32 N then limits both).
 - ``"horn"``: the same N, largest eigenvector by ``jnp.linalg.eigh`` (NaN gradients when
   the other eigenvalues repeat, e.g. at the identity with isotropic points).
 - ``"svd"``: Umeyama's SVD with the det correction (``jnp.linalg.svd``; slow, launch-bound
@@ -35,10 +35,11 @@ from kpservo.geometry.se3 import Pose
 
 METHODS = ("horn_power", "horn", "svd")
 _HIGHEST = jax.lax.Precision.HIGHEST
-# Repeated squarings for "horn_power": exponent 2^10 = 1024. Each squaring is one 4×4 product
-# (64 multiply-adds); 10 of them cost far less than one eigh call and leave r^1024 ≤ 1e-7 for
-# r ≤ 0.984, i.e. anything less degenerate than a point cloud ~60× longer than it is wide.
-_POWER_SQUARINGS = 24
+# Repeated squarings for "horn_power": exponent 2^20. Each squaring is one 4×4 product (64
+# multiply-adds), far cheaper than one eigh call. The error shrinks like r^(2^k): k = 10 broke
+# down (tens of degrees) on thin 3-point triangles (r ≈ 0.999); from k = 18 on the error
+# matched eigh's on every test case (float32 then limits both), so 20 leaves a margin.
+_POWER_SQUARINGS = 20
 # |λ_min| of a traceless symmetric 4×4 matrix is at most sqrt(3/4)·‖N‖_F, so this shift makes
 # N + c I positive semi-definite without computing any eigenvalue.
 _SHIFT_FACTOR = 0.8660254037844386 * 1.0001

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import json
 import os
+import queue
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -84,6 +86,12 @@ class Recorder:
         jpeg_quality: 0–100, for ``"jpg"``.
         meta: JSON-serialisable extras stored in the manifest (robot, mode, seed, ...).
         fsync: fsync every file (off only for throw-away recordings; crash safety needs it).
+        background: encode and write frames on a writer thread, so ``add_frame`` returns at
+            once (PNG encoding and three fsyncs of a 640×400 frame take tens of ms, most of a
+            10 Hz control period). The writer keeps the same order of writes, so a kill still
+            leaves every frame it finished; ``flush()`` waits for it.
+        max_pending: frames the writer may lag behind; beyond that ``add_frame`` blocks
+            (back-pressure: frames are never dropped).
     """
 
     def __init__(
@@ -95,6 +103,8 @@ class Recorder:
         jpeg_quality: int = 95,
         meta: dict[str, Any] | None = None,
         fsync: bool = True,
+        background: bool = True,
+        max_pending: int = 30,
     ) -> None:
         if rgb_format not in ("png", "jpg"):
             raise ValueError(f"rgb_format must be 'png' or 'jpg', got {rgb_format!r}")
@@ -110,9 +120,11 @@ class Recorder:
         )
         self.meta = dict(meta or {})
         self._fsync = fsync
-        self.num_frames = 0
+        self.num_frames = 0  # frames on disk
+        self._submitted = 0  # frames handed to add_frame
         self.num_commands = 0
         self._closed = False
+        self._manifest_lock = threading.Lock()
         intr = {k: getattr(intrinsics, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
         _write_atomic(self.path / "intrinsics.json", json.dumps(intr, indent=1).encode())
         self._frames = open(self.path / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
@@ -121,16 +133,54 @@ class Recorder:
         self._write_manifest(complete=False)
         if fsync:
             _fsync_dir(self.path)
+        self._writer_error: BaseException | None = None
+        self._queue: queue.Queue | None = None
+        if background:
+            self._queue = queue.Queue(maxsize=max(1, int(max_pending)))
+            self._writer = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
+            self._writer.start()
 
     # -- writing --------------------------------------------------------------------------
     def add_frame(self, frame: RGBDFrame) -> int:
-        """Store one frame; returns its index in the recording. Durable when it returns."""
+        """Store one frame; returns its index in the recording. Durable when it returns unless
+        ``background`` (then after ``flush()``/``close()``)."""
         self._check_open()
         if frame.intrinsics != self.intrinsics:
             raise ValueError(
                 f"frame intrinsics {frame.intrinsics} differ from the recording's {self.intrinsics}"
             )
-        i = self.num_frames
+        i = self._submitted
+        self._submitted += 1
+        if self._queue is None:
+            self._write_frame(i, frame)
+        else:  # copies: the source may reuse its buffers
+            self._queue.put((i, frame.rgb.copy(), frame.depth.copy(), frame.timestamp, frame.index))
+        return i
+
+    def flush(self) -> None:
+        """Wait until every frame handed to ``add_frame`` is on disk; re-raises a writer error."""
+        if self._closed:
+            return
+        if self._queue is not None:
+            self._queue.join()
+        self._check_open()
+
+    def _write_loop(self) -> None:
+        assert self._queue is not None
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._writer_error is None:  # after a failure, drain so producers never block
+                    i, rgb, depth, ts, idx = item
+                    self._write_frame(i, RGBDFrame(rgb, depth, self.intrinsics, ts, idx))
+            except BaseException as e:  # noqa: BLE001 - re-raised in the producer's thread
+                self._writer_error = e
+            finally:
+                self._queue.task_done()
+
+    def _write_frame(self, i: int, frame: RGBDFrame) -> None:
         rgb_rel = f"rgb/{i:06d}.{self.rgb_format}"
         depth_rel = f"depth/{i:06d}.png"
         rgb_bytes = _encode(f".{self.rgb_format}", frame.rgb[..., ::-1], self._rgb_params)
@@ -149,7 +199,6 @@ class Recorder:
         self._append(self._frames, line)
         self.num_frames = i + 1
         self._write_manifest(complete=False)
-        return i
 
     def add_command(
         self, u: np.ndarray, dt: float, timestamp: float | None = None, kind: str = "apply"
@@ -166,7 +215,7 @@ class Recorder:
             "u": [float(x) for x in u],
             "dt": float(dt),
             "kind": kind,
-            "frame": self.num_frames - 1,
+            "frame": self._submitted - 1,
         }
         self._append(self._commands, line)
         self.num_commands += 1
@@ -175,11 +224,21 @@ class Recorder:
         """Mark the recording complete (extra ``final_meta`` lands in the manifest's meta)."""
         if self._closed:
             return
+        self._closed = True
+        if self._queue is not None:
+            self._queue.put(None)
+            self._writer.join()
         self.meta.update(final_meta)
+        if self._writer_error is not None:
+            self.meta["writer_error"] = repr(self._writer_error)
         self._frames.close()
         self._commands.close()
         self._write_manifest(complete=True)
-        self._closed = True
+        if self._writer_error is not None:
+            raise RuntimeError(
+                f"recording {self.path}: writing frame {self.num_frames} failed; the recording "
+                f"holds frames 0..{self.num_frames - 1}"
+            ) from self._writer_error
 
     def __enter__(self) -> Recorder:
         return self
@@ -195,6 +254,10 @@ class Recorder:
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError(f"recording {self.path} is closed")
+        if self._writer_error is not None:
+            raise RuntimeError(
+                f"recording {self.path}: writing frame {self.num_frames} failed"
+            ) from self._writer_error
 
     def _put(self, path: Path, data: bytes) -> None:
         if self._fsync:
@@ -211,6 +274,10 @@ class Recorder:
             os.fsync(f.fileno())
 
     def _write_manifest(self, complete: bool) -> None:
+        with self._manifest_lock:
+            self._write_manifest_locked(complete)
+
+    def _write_manifest_locked(self, complete: bool) -> None:
         manifest = {
             "format": FORMAT,
             "version": VERSION,

@@ -174,9 +174,13 @@ class ReplaySource:
         bgr = self._imread(rec, "rgb", cv2.IMREAD_COLOR)
         dmm = self._imread(rec, "depth", cv2.IMREAD_UNCHANGED)
         if bgr.shape != (h, w, 3) or bgr.dtype != np.uint8:
-            raise RecordingError(f"{self.path / rec['rgb']}: {bgr.shape} {bgr.dtype}, not ({h}, {w}, 3) uint8")
+            raise RecordingError(
+                f"{self.path / rec['rgb']}: {bgr.shape} {bgr.dtype}, not ({h}, {w}, 3) uint8"
+            )
         if dmm.shape != (h, w) or dmm.dtype != np.uint16:
-            raise RecordingError(f"{self.path / rec['depth']}: {dmm.shape} {dmm.dtype}, not ({h}, {w}) uint16")
+            raise RecordingError(
+                f"{self.path / rec['depth']}: {dmm.shape} {dmm.dtype}, not ({h}, {w}) uint16"
+            )
         return RGBDFrame(
             np.ascontiguousarray(bgr[..., ::-1]),
             mm_to_depth(dmm),
@@ -190,8 +194,12 @@ class ReplaySource:
         d = _read_json(path)
         try:
             return Intrinsics(
-                float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                int(d["width"]), int(d["height"]),
+                float(d["fx"]),
+                float(d["fy"]),
+                float(d["cx"]),
+                float(d["cy"]),
+                int(d["width"]),
+                int(d["height"]),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise RecordingError(f"{path}: bad intrinsics ({e})") from e

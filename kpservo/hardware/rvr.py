@@ -70,6 +70,13 @@ def _import_sdk() -> Any:
     )
 
 
+def _echo(link: _SdkLink) -> None:
+    probe = [0x52, 0x56, 0x52, 0x2B]  # "RVR+"
+    reply = link.send(link.sdk.api_and_shell.echo(list(probe), target=TARGET_NORDIC, timeout=0))
+    if reply is None or list(reply.get("data", []))[: len(probe)] != probe:
+        raise RVRError(f"unexpected echo reply from the RVR: {reply!r}")
+
+
 class _SdkLink:
     """The SDK's asyncio serial client on an event loop in its own thread."""
 
@@ -115,7 +122,7 @@ class _SdkLink:
         fut = asyncio.run_coroutine_threadsafe(self._dal.send_command(**cmd), self._loop)
         try:
             return fut.result(timeout_s + 0.5)
-        except (TimeoutError, asyncio.TimeoutError) as e:
+        except TimeoutError as e:
             fut.cancel()
             raise RVRError(f"no response from the RVR within {timeout_s:.1f} s") from e
 
@@ -162,7 +169,7 @@ class RVRDriver:
         response_timeout_s: float = 2.0,
         wake_settle_s: float = 2.0,
         drive_mode: str = "rc_si",
-        track_width_m: float = 0.16,
+        track_width_m: float = 0.155,
         raw_full_scale_m_s: float = 1.555,
         handle_signals: bool = True,
     ) -> None:
@@ -210,11 +217,9 @@ class RVRDriver:
         sdk = _import_sdk()
         link = _SdkLink(sdk, self.port, self.baud, self.response_timeout_s)
         try:
-            probe = [0x52, 0x56, 0x52, 0x2B]  # "RVR+"
-            reply = link.send(sdk.api_and_shell.echo(list(probe), target=TARGET_NORDIC, timeout=0))
-            if reply is None or list(reply.get("data", []))[: len(probe)] != probe:
-                raise RVRError(f"unexpected echo reply from {self.port}: {reply!r}")
+            _echo(link)
             link.send(sdk.power.wake(target=TARGET_NORDIC, timeout=None))
+            _echo(link)  # the robot answers in order: wake has been taken when this returns
         except RVRError as e:
             link.close()
             raise RVRError(
@@ -225,15 +230,21 @@ class RVRDriver:
             link.close()
             raise
         self._link = link
-        if self.wake_settle_s > 0:
-            time.sleep(self.wake_settle_s)
-        self.stop()
-        self._wd_stop.clear()
-        self._wd_thread = threading.Thread(target=self._watchdog, name="rvr-watchdog", daemon=True)
-        self._wd_thread.start()
-        if self.handle_signals:
-            self._install_signal_handlers()
-        atexit.register(self._atexit_stop)
+        try:  # from here on, close() undoes whatever was set up (Ctrl-C during the settle too)
+            if self.handle_signals:
+                self._install_signal_handlers()
+            atexit.register(self._atexit_stop)
+            self._wd_stop.clear()
+            self._wd_thread = threading.Thread(
+                target=self._watchdog, name="rvr-watchdog", daemon=True
+            )
+            self._wd_thread.start()
+            self.stop()
+            if self.wake_settle_s > 0:
+                time.sleep(self.wake_settle_s)
+        except BaseException:
+            self.close()
+            raise
         return self
 
     def close(self) -> None:
@@ -243,6 +254,7 @@ class RVRDriver:
             return
         try:
             self.stop()
+            self.sync()  # the stop has reached the robot before the port closes
         except Exception as e:  # noqa: BLE001 - keep closing; the port may already be gone
             log.error("could not stop the RVR while closing: %s", e)
         self._wd_stop.set()
@@ -311,6 +323,13 @@ class RVRDriver:
             raise RVRError(f"unexpected battery reply {reply!r}")
         return int(reply["percentage"])
 
+    def sync(self) -> None:
+        """Round trip to the robot: returns once every command sent before has arrived
+        (the RVR handles packets in order). Raises RVRError on timeout."""
+        with self._lock:
+            link = self._require_open()
+        _echo(link)
+
     @property
     def last_command_time(self) -> float:
         """time.monotonic() of the last command sent (0 before the first)."""
@@ -339,7 +358,10 @@ class RVRDriver:
                     "timeout": None,
                     "inputs": [
                         sdk.Parameter(
-                            name="yawAngularVelocity", data_type="float", index=0, size=1,
+                            name="yawAngularVelocity",
+                            data_type="float",
+                            index=0,
+                            size=1,
                             value=yaw_deg_s,
                         ),
                         sdk.Parameter(

@@ -3,7 +3,7 @@
 It speaks the RVR's serial API protocol, written here from the packet format that
 ``sphero_sdk.common.protocol`` (sphero-sdk 0.3.4) encodes and decodes:
 
-    SOP 0x8D | escaped(flags, [target], [source], did, cid, seq, [err], payload..., checksum) | EOP 0xD8
+    SOP 0x8D | escape(flags [target] [source] did cid seq [err] payload.. checksum) | EOP 0xD8
 
 - escaping: 0x8D, 0xD8 and 0xAB inside a packet become 0xAB followed by 0x05, 0x50, 0x23;
 - checksum: ``~sum(bytes before it) & 0xFF``, so all unescaped bytes sum to 0xFF (mod 256);
@@ -262,7 +262,7 @@ class EmulatedRVR:
     def __init__(
         self,
         *,
-        track_width_m: float = 0.16,
+        track_width_m: float = 0.155,
         battery_percentage: int = 87,
         command_timeout_s: float | None = 2.0,
         raw_full_scale_m_s: float = 1.555,

@@ -26,6 +26,7 @@ Everything is fixed-shape (3×3 axes plus masks; ``q`` is (6,) with zeros where 
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Literal
 
 import jax
@@ -111,7 +112,7 @@ class ConfigSpace:
     def to_configs(self, R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
         """``to_config`` over a sequence. R: (T, 3, 3), t: (T, 3) -> (T, 6)."""
         assert R.ndim == 3 and R.shape[1:] == (3, 3) and t.shape == (R.shape[0], 3)
-        return jax.vmap(self.to_config)(R, t)
+        return _to_configs(self, R, t)
 
     def to_pose(self, q: jnp.ndarray) -> Pose:
         """Way back, to draw goals: the pose on the identified subspace with configuration q.
@@ -161,6 +162,11 @@ class ConfigSpace:
         zt = jnp.zeros(lead + (3 - d_t,), q_d.dtype)
         zr = jnp.zeros(lead + (3 - d_r,), q_d.dtype)
         return jnp.concatenate([q_d[..., :d_t], zt, q_d[..., d_t:], zr], axis=-1)
+
+
+@jax.jit
+def _to_configs(space: ConfigSpace, R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
+    return jax.vmap(space.to_config)(R, t)
 
 
 # ---- discovery ------------------------------------------------------------------------
@@ -299,28 +305,76 @@ def discover_config_space(
     if translation_origin not in ("pivot", "raw"):
         raise ValueError(f"translation_origin must be 'pivot' or 'raw', got {translation_origin!r}")
     if pivot_criterion not in ("increment", "displacement"):
-        raise ValueError(f"pivot_criterion must be 'increment' or 'displacement', got {pivot_criterion!r}")
+        raise ValueError(
+            f"pivot_criterion must be 'increment' or 'displacement', got {pivot_criterion!r}"
+        )
     if not ratio_threshold >= 1.0:
         raise ValueError(f"ratio_threshold must be ≥ 1, got {ratio_threshold}")
     dtype = jnp.result_type(R.dtype, t.dtype, jnp.float32)
-    R, t = R.astype(dtype), t.astype(dtype)
     w = jnp.ones(T, dtype) if valid is None else jnp.asarray(valid).reshape(T).astype(dtype)
     c_ref = (
         jnp.zeros(3, dtype) if ref_centroid is None else jnp.asarray(ref_centroid, dtype).reshape(3)
     )
+    u_in = None
+    if inputs is not None and translation_origin == "pivot":
+        u_in = jnp.asarray(inputs, dtype)
+        if u_in.ndim != 2 or u_in.shape[0] != T - 1:
+            raise ValueError(f"inputs must be ({T - 1}, m) for {T} poses, got {u_in.shape}")
+        if pivot_criterion != "increment":
+            raise ValueError("inputs are used by the 'increment' pivot criterion only")
+    return _discover(
+        R.astype(dtype),
+        t.astype(dtype),
+        w,
+        c_ref,
+        u_in,
+        ratio_threshold=float(ratio_threshold),
+        noise_floor_t=float(noise_floor_t),
+        noise_floor_r=float(noise_floor_r),
+        centre=bool(centre),
+        translation_origin=translation_origin,
+        pivot_criterion=pivot_criterion,
+        pivot_reg_rel=float(pivot_reg_rel),
+        pivot_reg_abs=float(pivot_reg_abs),
+    )
 
+
+# Jitted once per shape and option set (eager dispatch of the ~100 small ops was the cost).
+@partial(
+    jax.jit,
+    static_argnames=(
+        "ratio_threshold",
+        "noise_floor_t",
+        "noise_floor_r",
+        "centre",
+        "translation_origin",
+        "pivot_criterion",
+        "pivot_reg_rel",
+        "pivot_reg_abs",
+    ),
+)
+def _discover(
+    R,
+    t,
+    w,
+    c_ref,
+    u_in,
+    *,
+    ratio_threshold,
+    noise_floor_t,
+    noise_floor_r,
+    centre,
+    translation_origin,
+    pivot_criterion,
+    pivot_reg_rel,
+    pivot_reg_abs,
+) -> ConfigSpace:
+    dtype = R.dtype
     r = jax.vmap(so3.log)(R)  # (T, 3) radians
     axes_r, sv_r, rms_r, mean_r = _principal(r, w, centre)
     d_r = _rank(sv_r, rms_r, ratio_threshold, noise_floor_r)
 
     if translation_origin == "pivot":
-        u_in = None
-        if inputs is not None:
-            u_in = jnp.asarray(inputs, dtype)
-            if u_in.ndim != 2 or u_in.shape[0] != T - 1:
-                raise ValueError(f"inputs must be ({T - 1}, m) for {T} poses, got {u_in.shape}")
-            if pivot_criterion != "increment":
-                raise ValueError("inputs are used by the 'increment' pivot criterion only")
         pivot = _solve_pivot(
             R, t, w, c_ref, pivot_criterion, pivot_reg_rel, pivot_reg_abs, inputs=u_in
         )

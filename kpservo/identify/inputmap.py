@@ -15,6 +15,8 @@ that discovered different dimensions.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
@@ -125,12 +127,7 @@ def _fit_core(
     n_inactive = jnp.sum(1.0 - mask_u).astype(jnp.int32)
     rank = (rank_all - n_inactive).astype(jnp.int32)
     n_active_u = jnp.sum(mask_u).astype(jnp.int32)
-    ok = (
-        (rank == n_active_u)
-        & (cond <= max_cond)
-        & (n >= min_samples)
-        & jnp.all(jnp.isfinite(M))
-    )
+    ok = (rank == n_active_u) & (cond <= max_cond) & (n >= min_samples) & jnp.all(jnp.isfinite(M))
     return InputMapFit(
         M=M,
         cond=cond,
@@ -143,7 +140,7 @@ def _fit_core(
     )
 
 
-def _prepare(q, u, dt, valid, smoothing):
+def _check(q, u, dt, smoothing):
     q = jnp.asarray(q)
     u = jnp.asarray(u)
     if q.ndim != 2 or u.ndim != 2:
@@ -154,21 +151,81 @@ def _prepare(q, u, dt, valid, smoothing):
             f"q must have one more sample than u (u_k acts between q_k and q_k+1): "
             f"q {q.shape}, u {u.shape}"
         )
-    if not dt > 0:
+    if isinstance(dt, (int, float)) and not dt > 0:
         raise ValueError(f"dt must be positive, got {dt}")
+    if smoothing and smoothing > T:
+        raise ValueError(f"smoothing window {smoothing} longer than the sequence ({T})")
     dtype = jnp.result_type(q.dtype, u.dtype, jnp.float32)
-    q, u = q.astype(dtype), u.astype(dtype)
+    return q.astype(dtype), u.astype(dtype)
+
+
+def _prepare(q, u, dt, valid, smoothing):
+    """-> q̇ samples Y (n, d), inputs U (n, m), weights w (n,)."""
+    dtype = q.dtype
+    T = u.shape[0]
     Y = (q[1:] - q[:-1]) / dt
     w = jnp.ones(T, dtype) if valid is None else jnp.asarray(valid).reshape(T).astype(dtype)
     if smoothing and smoothing > 1:
-        if smoothing > T:
-            raise ValueError(f"smoothing window {smoothing} longer than the sequence ({T})")
         Y = _moving_average(Y * w[:, None], smoothing)
         U = _moving_average(u * w[:, None], smoothing)
         # a smoothed sample is used only if its whole window was valid
         w = (_moving_average(w[:, None], smoothing)[:, 0] > 1.0 - 1e-6).astype(dtype)
         return Y, U, w
     return Y, u, w
+
+
+_STATIC = ("smoothing", "robust", "huber_delta", "max_cond", "min_samples", "rank_tol")
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def _report(q, u, dt, valid, *, smoothing, robust, huber_delta, max_cond, min_samples, rank_tol):
+    Y, U, w = _prepare(q, u, dt, valid, smoothing)
+    d, m = Y.shape[1], U.shape[1]
+    return _fit_core(
+        Y,
+        U,
+        w,
+        jnp.ones(d, bool),
+        jnp.ones(m, bool),
+        robust=robust,
+        huber_delta=huber_delta,
+        max_cond=max_cond,
+        min_samples=2 * m if min_samples is None else min_samples,
+        rank_tol=rank_tol,
+    )
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def _report_masked(
+    q, u, mask, dt, valid, *, smoothing, robust, huber_delta, max_cond, min_samples, rank_tol
+):
+    Y, U, w = _prepare(q, u, dt, valid, smoothing)
+    fit = _fit_core(
+        Y,
+        U,
+        w,
+        mask,
+        mask,
+        robust=robust,
+        huber_delta=huber_delta,
+        max_cond=max_cond,
+        min_samples=0,  # checked below against the active count, which may be traced
+        rank_tol=rank_tol,
+    )
+    need = 2 * jnp.sum(mask) if min_samples is None else min_samples
+    M = fit.M + jnp.diag(jnp.where(mask, 0.0, 1.0).astype(fit.M.dtype))
+    return replace(fit, M=M, ok=fit.ok & (fit.num_samples >= need))
+
+
+def _options(smoothing, robust, huber_delta, max_cond, min_samples, rank_tol) -> dict:
+    return dict(
+        smoothing=int(smoothing or 0),
+        robust=bool(robust),
+        huber_delta=None if huber_delta is None else float(huber_delta),
+        max_cond=float(max_cond),
+        min_samples=None if min_samples is None else int(min_samples),
+        rank_tol=float(rank_tol),
+    )
 
 
 def fit_input_map_report(
@@ -200,20 +257,9 @@ def fit_input_map_report(
     Returns:
         InputMapFit with ``M`` (d, m).
     """
-    Y, U, w = _prepare(q, u, dt, valid, smoothing)
-    d, m = Y.shape[1], U.shape[1]
-    return _fit_core(
-        Y,
-        U,
-        w,
-        jnp.ones(d, bool),
-        jnp.ones(m, bool),
-        robust=robust,
-        huber_delta=huber_delta,
-        max_cond=max_cond,
-        min_samples=2 * m if min_samples is None else min_samples,
-        rank_tol=rank_tol,
-    )
+    q, u = _check(q, u, dt, smoothing)
+    opts = _options(smoothing, robust, huber_delta, max_cond, min_samples, rank_tol)
+    return _report(q, u, dt, valid, **opts)
 
 
 def fit_input_map(q: jnp.ndarray, u: jnp.ndarray, dt: float, **kwargs) -> jnp.ndarray:
@@ -265,32 +311,17 @@ def fit_input_map_masked(
     """Fixed-shape fit for batches (vmap over worlds with different discovered dimensions).
 
     q: (T+1, 6) configurations in the ConfigSpace layout, u: (T, 6) inputs laid out in the same
-    slots (input j drives mostly configuration j's subspace; inputs of inactive slots ignored),
-    mask: (6,) bool (``ConfigSpace.mask``), dt seconds. Returns InputMapFit with M (6, 6):
-    the fitted block on active rows × active columns, identity on inactive diagonal entries,
-    zeros elsewhere (so ``M⁻¹`` exists and leaves inactive slots at 0). ``min_samples`` defaults
-    to 2 × the number of active inputs.
+    slots (inputs of inactive slots ignored), mask: (6,) bool (``ConfigSpace.mask``), dt
+    seconds. Returns InputMapFit with M (6, 6): the fitted block on active rows × active
+    columns, identity on inactive diagonal entries, zeros elsewhere (so ``M⁻¹`` exists and
+    leaves inactive slots at 0). ``min_samples`` defaults to 2 × the number of active inputs.
     """
-    Y, U, w = _prepare(q, u, dt, valid, smoothing)
-    if Y.shape[1] != 6 or U.shape[1] != 6:
-        raise ValueError(f"masked fit expects q (T+1, 6) and u (T, 6), got {Y.shape}, {U.shape}")
+    q, u = _check(q, u, dt, smoothing)
+    if q.shape[1] != 6 or u.shape[1] != 6:
+        raise ValueError(f"masked fit expects q (T+1, 6) and u (T, 6), got {q.shape}, {u.shape}")
     mask = jnp.asarray(mask).reshape(6).astype(bool)
-    n_act = jnp.sum(mask)
-    fit = _fit_core(
-        Y,
-        U,
-        w,
-        mask,
-        mask,
-        robust=robust,
-        huber_delta=huber_delta,
-        max_cond=max_cond,
-        min_samples=0,  # checked below against the active count, which may be traced
-        rank_tol=rank_tol,
-    )
-    need = 2 * n_act if min_samples is None else min_samples
-    M = fit.M + jnp.diag(jnp.where(mask, 0.0, 1.0).astype(fit.M.dtype))
-    return replace(fit, M=M, ok=fit.ok & (fit.num_samples >= need))
+    opts = _options(smoothing, robust, huber_delta, max_cond, min_samples, rank_tol)
+    return _report_masked(q, u, mask, dt, valid, **opts)
 
 
 def embed_input_map(M: jnp.ndarray, d_t: int, d_r: int) -> jnp.ndarray:

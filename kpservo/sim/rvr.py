@@ -210,7 +210,9 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
             config.seed, config.top_texture_px, "body", span / config.top_texture_px
         ),
         "floor.png": _render.texture_png(
-            config.seed, config.floor_texture_px, "background",
+            config.seed,
+            config.floor_texture_px,
+            "background",
             config.floor_tile_m / config.floor_texture_px,
         ),
     }
@@ -407,7 +409,7 @@ class RVRTwin:
     def project_points(
         self, points_body: np.ndarray, T_cam_B: Pose | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """points_body: (N, 3) in B -> (uv (N, 2) pixels, z (N,) metres) at T_cam_B (default now)."""
+        """points_body: (N, 3) in B -> (uv (N, 2) pixels, z (N,) metres) at T_cam_B (or now)."""
         R, t = _np_pose(self.body_pose_cam() if T_cam_B is None else T_cam_B)
         pc = np.asarray(points_body, np.float64) @ R.T + t
         k = self._intrinsics

@@ -284,16 +284,12 @@ def project_np(points_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
     )
 
 
-def check_view(config: TShapeConfig, T_cam_W: Pose, what: str = "plane") -> None:
-    """Raise ValueError unless every point of the body stays inside the image (with
-    ``view_margin_px``) over the whole joint range, and the background fills the view.
-
-    Sufficient test: for a fixed rotation the image of a plane region under perspective is
-    convex, so the slide-range corners bound it; the rotation range is sampled every 1 deg
-    (the margin covers the gaps); the body is the convex hull of its outline at both faces.
-    """
-    intr = config.intrinsics()
-    R_cw, t_cw = _pose_np(T_cam_W)
+def body_hull_points_plane(config: TShapeConfig) -> np.ndarray:
+    """(M, 3) points in W whose convex hull, per hinge angle, covers every position of the body
+    over the joint range: the outline at both faces, at the four slide-range corners, for hinge
+    angles every 0.5 deg over the range. (For a fixed rotation the image of a plane region under
+    perspective is convex, so the slide corners bound it; the view margin covers the gaps
+    between sampled angles.)"""
     xy = t_outline(config)
     hull = np.concatenate(
         [
@@ -303,20 +299,29 @@ def check_view(config: TShapeConfig, T_cam_W: Pose, what: str = "plane") -> None
     )
     r = config.slide_range_m
     hr = math.radians(config.hinge_range_deg)
-    thetas = np.linspace(-hr, hr, int(math.ceil(2 * config.hinge_range_deg)) + 1)
-    pts = []
-    for th in thetas:
-        for s1 in (-r, r):
-            for s2 in (-r, r):
-                P = body_pose_plane(np.array([s1, s2, th]), config)
-                pts.append(hull @ np.asarray(P.R).T + np.asarray(P.t))
-    pw = np.concatenate(pts)
+    thetas = np.linspace(-hr, hr, int(math.ceil(4 * config.hinge_range_deg)) + 1)
+    a = np.array([*config.hinge_xy_m, 0.0])
+    c, s = np.cos(thetas), np.sin(thetas)
+    Rz = np.zeros((len(thetas), 3, 3))
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    rotated = np.einsum("tij,nj->tni", Rz, hull - a) + a  # (T, 16, 3)
+    slides = np.array([[s1, s2, 0.0] for s1 in (-r, r) for s2 in (-r, r)])
+    return (rotated[:, None, :, :] + slides[None, :, None, :]).reshape(-1, 3)
+
+
+def view_violation(
+    config: TShapeConfig, T_cam_W: Pose, hull_W: np.ndarray | None = None
+) -> str | None:
+    """None if every body point stays inside the image (with ``view_margin_px``) over the
+    whole joint range and the background fills the view; else the reason, as a sentence."""
+    intr = config.intrinsics()
+    R_cw, t_cw = _pose_np(T_cam_W)
+    pw = body_hull_points_plane(config) if hull_W is None else hull_W
     pc = pw @ R_cw.T + t_cw
     m = config.view_margin_px
+    r = config.slide_range_m
     if np.any(pc[:, 2] <= config.near_m):
-        raise ValueError(
-            f"{what}: the body comes closer than near_m={config.near_m} m to the camera"
-        )
+        return f"the body comes closer than near_m={config.near_m} m to the camera"
     uv = project_np(pc, intr)
     out = (
         (uv[:, 0] < m)
@@ -326,11 +331,11 @@ def check_view(config: TShapeConfig, T_cam_W: Pose, what: str = "plane") -> None
     )
     if np.any(out):
         worst = uv[np.argmax(np.abs(uv - [intr.cx, intr.cy]).max(axis=1))]
-        raise ValueError(
-            f"{what} takes the body out of view: over the joint range (slides ±{r} m, hinge "
+        return (
+            f"takes the body out of view: over the joint range (slides ±{r} m, hinge "
             f"±{config.hinge_range_deg} deg) a body point projects to pixel "
             f"({worst[0]:.1f}, {worst[1]:.1f}), outside the {intr.width}x{intr.height} image "
-            f"with a {m} px margin; reduce the ranges, the tilt, or widen fovy_deg"
+            f"with a {m} px margin; reduce the ranges or the tilt, or widen fovy_deg"
         )
     # Background: the rays of the four image corners must hit the quad.
     R_wc = R_cw.T
@@ -340,14 +345,22 @@ def check_view(config: TShapeConfig, T_cam_W: Pose, what: str = "plane") -> None
     for u, v in ((0, 0), (w1, 0), (0, h1), (w1, h1)):
         d = R_wc @ np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0])
         if d[2] >= -1e-9:
-            raise ValueError(f"{what}: an image corner sees above the horizon (tilt too large)")
+            return "an image corner sees above the horizon (tilt too large)"
         s = -c_w[2] / d[2]
         hit = c_w + s * d
         if max(abs(hit[0]), abs(hit[1])) > half or s > config.far_m:
-            raise ValueError(
-                f"{what}: the background ({config.background_size_m} m square, far "
-                f"{config.far_m} m) does not fill the view; enlarge background_size_m/far_m"
+            return (
+                f"the background ({config.background_size_m} m square, far {config.far_m} m) "
+                "does not fill the view; enlarge background_size_m/far_m"
             )
+    return None
+
+
+def check_view(config: TShapeConfig, T_cam_W: Pose, what: str = "plane") -> None:
+    """Raise ValueError (naming ``what``) if ``view_violation`` finds a problem."""
+    why = view_violation(config, T_cam_W)
+    if why is not None:
+        raise ValueError(f"{what}: {why}")
 
 
 # --------------------------------------------------------------------------------------------

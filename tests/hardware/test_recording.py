@@ -210,7 +210,7 @@ CHILD = textwrap.dedent(
     from kpservo.vision.camera import Intrinsics, RGBDFrame
     intr = Intrinsics(300.0, 300.0, 159.5, 99.5, 320, 200)
     rng = np.random.default_rng(0)
-    rec = Recorder(sys.argv[1], intr)
+    rec = Recorder(sys.argv[1], intr, background=sys.argv[2] == "1")
     i = 0
     while True:
         rgb = rng.integers(0, 256, size=(200, 320, 3), dtype=np.uint8)
@@ -223,10 +223,13 @@ CHILD = textwrap.dedent(
 )
 
 
-def test_sigkill_mid_run_leaves_readable_recording(tmp_path):
+@pytest.mark.parametrize("background", [False, True])
+def test_sigkill_mid_run_leaves_readable_recording(tmp_path, background):
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-c", CHILD, str(run)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", CHILD, str(run), str(int(background))],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         acked, deadline = -1, time.monotonic() + 60
@@ -243,7 +246,8 @@ def test_sigkill_mid_run_leaves_readable_recording(tmp_path):
         proc.stdout.close()
     src = ReplaySource(run)
     assert not src.complete
-    assert len(src) >= acked + 1, "every acknowledged frame must be readable"
+    if not background:  # synchronous writes: every acknowledged frame is on disk
+        assert len(src) >= acked + 1, "every acknowledged frame must be readable"
     for i in range(len(src)):
         f = src.capture()
         assert f.index == i and f.rgb.shape == (200, 320, 3)
@@ -262,3 +266,42 @@ def test_partial_tail_of_killed_run_is_dropped(tmp_path):
     f.write_bytes(data[:-15])  # the kill came while the third line was being appended
     src = ReplaySource(tmp_path / "run")
     assert len(src) == 2 and not src.complete
+
+
+def test_background_writer_error_surfaces(tmp_path, monkeypatch):
+    import kpservo.hardware.recording as recording
+
+    real = recording._encode
+    calls = {"n": 0}
+
+    def flaky(ext, img, params):
+        calls["n"] += 1
+        if calls["n"] == 5:  # third frame's rgb (two images per frame)
+            raise OSError("disk full")
+        return real(ext, img, params)
+
+    monkeypatch.setattr(recording, "_encode", flaky)
+    rng = np.random.default_rng(0)
+    rec = Recorder(tmp_path / "r", INTR, background=True)
+    for i in range(3):
+        rec.add_frame(make_frame(i, rng))
+    with pytest.raises(RuntimeError, match="writing frame 2 failed"):
+        rec.flush()
+    with pytest.raises(RuntimeError, match="holds frames 0..1"):
+        rec.close()
+    src = ReplaySource(tmp_path / "r")
+    assert len(src) == 2 and "disk full" in src.manifest["meta"]["writer_error"]
+
+
+def test_background_and_sync_write_the_same(tmp_path):
+    rng = np.random.default_rng(5)
+    frames = [make_frame(i, rng) for i in range(4)]
+    for bg in (False, True):
+        with Recorder(tmp_path / f"r{bg}", INTR, background=bg) as rec:
+            for f in frames:
+                rec.add_frame(f)
+    a, b = ReplaySource(tmp_path / "rFalse"), ReplaySource(tmp_path / "rTrue")
+    for _ in frames:
+        fa, fb = a.capture(), b.capture()
+        np.testing.assert_array_equal(fa.rgb, fb.rgb)
+        np.testing.assert_array_equal(fa.depth, fb.depth)

@@ -59,7 +59,7 @@ def test_wake_echo_and_battery(emu):
         assert emu.state().awake
         assert rvr.battery_percentage() == 63
     names = [c.name for c in emu.commands]
-    assert names[:2] == ["echo", "wake"]
+    assert names[:3] == ["echo", "wake", "echo"]
     seqs = [c.seq for c in emu.commands]
     assert len(set(seqs)) == len(seqs), "the SDK numbers every packet"
 
@@ -151,7 +151,8 @@ def test_bad_commands_stop_and_raise(emu):
         rvr.apply(np.array([0.2, 0.0]), 0.1)
         with pytest.raises(ValueError, match="non-finite"):
             rvr.apply(np.array([np.nan, 0.0]), 0.1)
-        assert emu.wait_for(lambda e: is_zero_drive(e.commands_named(*DRIVE_COMMANDS)[-1]), 1.0)
+        rvr.sync()
+        assert is_zero_drive(emu.commands_named(*DRIVE_COMMANDS)[-1])
         with pytest.raises(ValueError, match="shape"):
             rvr.apply(np.zeros(3), 0.1)
 

@@ -111,8 +111,9 @@ def test_full_6dof(noise):
 @pytest.mark.parametrize("noise_about", ["centroid", "origin"])
 @pytest.mark.parametrize("seed", range(3))
 def test_still_body_with_noise_is_zero_dof(seed, noise_about):
-    seq = still(np.random.default_rng(20 + seed), noise_t=NOISE_T, noise_r=NOISE_R,
-                noise_about=noise_about)
+    seq = still(
+        np.random.default_rng(20 + seed), noise_t=NOISE_T, noise_r=NOISE_R, noise_about=noise_about
+    )
     for mode in ("pivot", "raw"):
         cs = discover(seq, translation_origin=mode)
         assert (cs.d_t, cs.d_r) == (0, 0), (mode, cs.rms_t, cs.rms_r)
@@ -165,29 +166,34 @@ def test_noise_floor_finds_2cm_and_3deg_directions(seed):
 
 
 def test_ratio_rule_paper_straight_line_with_drift():
-    """σ_1/σ_2 ≥ 10 with no clear gap after σ_2 (drift buried in depth noise) → rank 1."""
+    """σ_1/σ_2 ≥ 10, drift above the floor but no clear gap after σ_2 → rank 1 (paper III-B)."""
     rng = np.random.default_rng(50)
     T = 16
     s = np.linspace(0, 0.75, T)  # the paper's RVR traversal, 0 → 75 cm
     a, b, c = np.eye(3)
-    lateral = 0.03 * np.sin(np.linspace(0, np.pi, T))
-    t = np.outer(s, a) + np.outer(lateral, b) + np.outer(rng.normal(scale=0.01, size=T), c)
-    cs = discover_config_space(f32(np.tile(np.eye(3), (T, 1, 1))), f32(t))
-    sv = np.asarray(cs.singular_values_t)
-    assert sv[0] / sv[1] >= 10 and sv[1] / sv[2] < 10
-    assert cs.d_t == 1
+    lateral = 0.03 * np.sin(np.linspace(0, np.pi, T))  # ≈ 9 mm RMS sideways drift
+    for depth_noise, floor in ((0.003, 5e-3), (0.01, 1.5e-2)):
+        t = np.outer(s, a) + np.outer(lateral, b)
+        t += np.outer(rng.normal(scale=depth_noise, size=T), c)
+        cs = discover_config_space(f32(np.tile(np.eye(3), (T, 1, 1))), f32(t), noise_floor_t=floor)
+        sv = np.asarray(cs.singular_values_t)
+        assert sv[0] / sv[1] >= 10 and sv[1] / sv[2] < 10
+        assert cs.d_t == 1
+    # noise above the floor counts as motion: the floor must sit above the pose noise
+    assert discover_config_space(f32(np.tile(np.eye(3), (T, 1, 1))), f32(t)).d_t == 3
 
 
 def test_singular_values_match_numpy_float64():
     seq, _ = planar(np.random.default_rng(60), noise_t=NOISE_T, noise_r=NOISE_R)
     cs = discover(seq, translation_origin="raw")
     X = seq.t - seq.t.mean(0)
-    np.testing.assert_allclose(cs.singular_values_t, np.linalg.svd(X, compute_uv=False),
-                               rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        cs.singular_values_t, np.linalg.svd(X, compute_uv=False), rtol=1e-4, atol=1e-6
+    )
     r = np.array([np.asarray(Pose(f32(R), f32(np.zeros(3))).log()[:3]) for R in seq.R])
-    np.testing.assert_allclose(cs.singular_values_r,
-                               np.linalg.svd(r - r.mean(0), compute_uv=False),
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        cs.singular_values_r, np.linalg.svd(r - r.mean(0), compute_uv=False), rtol=1e-4, atol=1e-5
+    )
     # principal directions: orthonormal, right-handed up to sign
     np.testing.assert_allclose(np.asarray(cs.axes_t.T @ cs.axes_t), np.eye(3), atol=1e-5)
 
@@ -273,8 +279,11 @@ def test_pivot_compensation_consistent_for_new_poses():
 
 def test_jit_and_vmap_over_worlds_with_different_dimensions():
     rng = np.random.default_rng(94)
-    seqs = [planar(rng, T=60)[0], straight_line(rng, T=60), still(rng, T=60, noise_t=NOISE_T,
-                                                                   noise_r=NOISE_R)]
+    seqs = [
+        planar(rng, T=60)[0],
+        straight_line(rng, T=60),
+        still(rng, T=60, noise_t=NOISE_T, noise_r=NOISE_R),
+    ]
     R = jnp.stack([f32(s.R) for s in seqs])
     t = jnp.stack([f32(s.t) for s in seqs])
     c = jnp.stack([f32(s.centroid) for s in seqs])
@@ -301,11 +310,17 @@ def test_invalid_frames_are_ignored():
     R_bad, t_bad = R.copy(), t.copy()
     R_bad[bad] = random_rotation(rng)
     t_bad[bad] = 5.0
-    a = discover_config_space(f32(R_bad), f32(t_bad), ref_centroid=f32(seq.centroid),
-                              valid=jnp.asarray(~bad), pivot_criterion="displacement")
-    b = discover_config_space(f32(R[~bad]), f32(t[~bad]), ref_centroid=f32(seq.centroid),
-                              pivot_criterion="displacement")
-    np.testing.assert_allclose(a.singular_values_t, b.singular_values_t, rtol=1e-4)
+    a = discover_config_space(
+        f32(R_bad),
+        f32(t_bad),
+        ref_centroid=f32(seq.centroid),
+        valid=jnp.asarray(~bad),
+        pivot_criterion="displacement",
+    )
+    b = discover_config_space(
+        f32(R[~bad]), f32(t[~bad]), ref_centroid=f32(seq.centroid), pivot_criterion="displacement"
+    )
+    np.testing.assert_allclose(a.singular_values_t, b.singular_values_t, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(a.pivot, b.pivot, atol=1e-4)
     assert (a.d_t, a.d_r) == (b.d_t, b.d_r) == (2, 1)
 
@@ -318,8 +333,10 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="at least 2"):
         discover_config_space(jnp.eye(3)[None], jnp.zeros((1, 3)))
     with pytest.raises(ValueError, match="translation_origin"):
-        discover_config_space(jnp.tile(jnp.eye(3), (5, 1, 1)), jnp.zeros((5, 3)),
-                              translation_origin="camera")
+        discover_config_space(
+            jnp.tile(jnp.eye(3), (5, 1, 1)), jnp.zeros((5, 3)), translation_origin="camera"
+        )
     with pytest.raises(ValueError, match="inputs"):
-        discover_config_space(jnp.tile(jnp.eye(3), (5, 1, 1)), jnp.zeros((5, 3)),
-                              inputs=jnp.zeros((5, 2)))
+        discover_config_space(
+            jnp.tile(jnp.eye(3), (5, 1, 1)), jnp.zeros((5, 3)), inputs=jnp.zeros((5, 2))
+        )

@@ -33,7 +33,9 @@ def test_straight_drive_moves_along_heading():
     for _ in range(16):
         tw.apply(np.array([0.05, 0.0]), 0.1)
     x, y, th = tw.pose_2d
-    np.testing.assert_allclose([x - 0.1, y + 0.05], 0.08 * np.array([math.cos(th0), math.sin(th0)]), atol=1e-12)
+    np.testing.assert_allclose(
+        [x - 0.1, y + 0.05], 0.08 * np.array([math.cos(th0), math.sin(th0)]), atol=1e-12
+    )
     assert th == pytest.approx(th0, abs=1e-12)
     assert tw.time == pytest.approx(1.6)
     # MuJoCo's body pose agrees with the planar state.
@@ -101,7 +103,10 @@ def test_integrator_against_fine_euler():
 
 def test_saturation_and_bad_input():
     cfg = RVRTwinConfig()
-    assert body_velocity(np.array([5.0, 0.0]), dataclasses.replace(cfg, track_asymmetry=0, slip=0))[0] == 2.0
+    assert (
+        body_velocity(np.array([5.0, 0.0]), dataclasses.replace(cfg, track_asymmetry=0, slip=0))[0]
+        == 2.0
+    )
     tw = RVRTwin(IDEAL)
     with pytest.raises(ValueError, match="finite"):
         tw.apply(np.array([np.nan, 0.0]), 0.1)
@@ -150,37 +155,50 @@ def test_top_plate_depth_and_projection(twin):
     assert twin.in_view(margin_px=5)
 
 
-def test_image_motion_matches_ground_truth(twin):
-    """Image flow of the textured top follows the true pose (checks MuJoCo -> OpenCV camera)."""
-    twin.set_pose_2d(np.array([0.0, 0.0, 0.0]))
-    f0 = twin.capture(noisy=False)
-    T0 = twin.body_pose_cam()
-    twin.apply(np.array([0.0, 0.6]), 0.2)
-    twin.apply(np.array([0.1, 0.0]), 0.2)
-    f1 = twin.capture(noisy=False)
-    T1 = twin.body_pose_cam()
+def _lk_against_truth(twin, u, dt, flip_rotation=False):
+    """Track the top plate with LK between two renders; median distance (px) between the
+    tracked points and their prediction through the plate plane and the true relative pose."""
+    twin.set_pose_2d(np.array([0.0, 0.0, 0.3]))
+    f0, T0 = twin.capture(noisy=False), twin.body_pose_cam()
+    twin.apply(np.asarray(u, float), dt)
+    f1, T1 = twin.capture(noisy=False), twin.body_pose_cam()
     g0 = cv2.cvtColor(f0.rgb, cv2.COLOR_RGB2GRAY)
     g1 = cv2.cvtColor(f1.rgb, cv2.COLOR_RGB2GRAY)
-    # Keypoints on the top plate only.
     mask = np.zeros_like(g0)
     uv_c, _ = twin.project_points(twin.top_plate_corners(), T0)
     cv2.fillConvexPoly(mask, np.rint(uv_c).astype(np.int32), 255)
-    mask = cv2.erode(mask, np.ones((7, 7), np.uint8))
+    mask = cv2.erode(mask, np.ones((9, 9), np.uint8))
     p0 = cv2.goodFeaturesToTrack(g0, 200, 0.01, 3, mask=mask)
     assert p0 is not None and len(p0) >= 30, "the textured top must give keypoints"
     p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, winSize=(21, 21), maxLevel=3)
     ok = st.ravel() == 1
     uv0, uv1 = p0.reshape(-1, 2)[ok], p1.reshape(-1, 2)[ok]
-    # Predict uv1 from uv0 through the plate plane and the true relative pose.
     k = twin.intrinsics
     z0 = twin.config.camera_height_m - twin.config.height_m
-    P0 = np.stack([(uv0[:, 0] - k.cx) / k.fx * z0, (uv0[:, 1] - k.cy) / k.fy * z0, np.full(len(uv0), z0)], 1)
+    P0 = np.stack(
+        [(uv0[:, 0] - k.cx) / k.fx * z0, (uv0[:, 1] - k.cy) / k.fy * z0, np.full(len(uv0), z0)], 1
+    )
     rel = RVRTwin.relative_pose(T1, T0)
-    P1 = P0 @ np.asarray(rel.R).T + np.asarray(rel.t)
+    R = np.asarray(rel.R)
+    if flip_rotation:
+        R = R.T
+    P1 = P0 @ R.T + np.asarray(rel.t)
     pred = np.stack([k.fx * P1[:, 0] / P1[:, 2] + k.cx, k.fy * P1[:, 1] / P1[:, 2] + k.cy], 1)
-    err = np.linalg.norm(pred - uv1, axis=1)
-    assert np.median(err) < 0.3, f"median flow error {np.median(err):.2f} px"
-    assert np.median(np.linalg.norm(uv1 - uv0, axis=1)) > 5, "the robot must visibly move"
+    flow = np.median(np.linalg.norm(uv1 - uv0, axis=1))
+    return float(np.median(np.linalg.norm(pred - uv1, axis=1))), float(flow)
+
+
+def test_image_motion_matches_ground_truth(twin):
+    """LK flow on the rendered top follows the true pose: checks the MuJoCo -> OpenCV camera
+    conversion, the intrinsics and the sign of the heading."""
+    err, flow = _lk_against_truth(twin, [0.1, 0.0], 0.3)
+    assert flow > 4, "the robot must visibly move"
+    assert err < 0.1, f"translation: median error {err:.3f} px"
+    # LK's translational window model costs a little accuracy under rotation.
+    err, flow = _lk_against_truth(twin, [0.0, 0.4], 0.2)
+    err_flipped, _ = _lk_against_truth(twin, [0.0, 0.4], 0.2, flip_rotation=True)
+    assert flow > 1 and err < 0.3, f"rotation: median error {err:.3f} px"
+    assert err_flipped > 3 * err, "the heading's sign shows in the image"
 
 
 def test_same_seed_same_frames():

@@ -1,0 +1,364 @@
+"""Relative pose of every frame of a real RGB-D folder w.r.t. its first frame.
+
+    python experiments/relative_pose.py data_dir=../shared/data/redkitchen-300-349 [key=value ...]
+
+Per frame k: match frame 0 ↔ frame k (per-frame matcher), sample depth at both keypoint sets,
+back-project, RANSAC-Kabsch (kpservo.geometry.ransac_kabsch), compare with the folder's poses
+(camera-to-world; the pose of k relative to s is ``inv(pose_k) @ pose_s``).
+
+Two estimators run side by side on the same frames:
+
+- ``baseline``: SIFT + Lowe ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch, colour
+  and depth taken as registered (what a plain pipeline does);
+- ours (config below, defaults picked by measurement, see docs/architecture.md): depth
+  registered to colour by a similarity fitted to the sequence's own edges (no ground truth),
+  then matcher + depth sampling with straddle rejection + RANSAC-Kabsch, direct to frame 0,
+  falling back to chaining through the previous frame when frame 0 has too few inliers.
+
+Writes into the Hydra run dir: ``metrics.json`` (``rotation_error_deg`` and
+``translation_error_m``, each ``{median, p90}`` over frames 1..T-1, for ours; the same for
+``baseline``; their ratios), ``per_frame.csv`` and ``errors.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import hydra
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import MISSING, OmegaConf
+
+from kpservo.geometry import ransac_kabsch
+from kpservo.vision.camera import (
+    DepthRegistration,
+    Intrinsics,
+    back_project,
+    estimate_depth_registration,
+    sample_depth,
+)
+from kpservo.vision.io import read_rgbd_folder
+from kpservo.vision.matchers import make_matcher
+
+log = logging.getLogger("relative_pose")
+
+
+# ---------------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class MatcherConf:
+    name: str = "sift"  # sift | orb | xfeat | xfeat+lighterglue
+    ratio: float = 0.85  # Lowe's ratio (sift, orb); paper: 0.85
+    mutual: bool = False  # sift: also require mutual nearest neighbours
+    max_features: int = 0  # sift/orb feature cap (0 = all for SIFT)
+    top_k: int = 2048  # xfeat keypoints per image
+
+
+@dataclasses.dataclass
+class DepthConf:
+    method: str = "bilinear"  # nearest | bilinear | median
+    window: int = 5  # median window, pixels (odd)
+    edge_threshold: float | None = 0.03  # straddle rejection, relative depth spread; null = off
+    min_depth: float = 0.3  # metres; readings outside [min, max] are invalid
+    max_depth: float = 4.0
+
+
+@dataclasses.dataclass
+class RegistrationConf:
+    mode: str = "auto"  # auto (fit to this sequence's edges) | none | manual
+    scale: float = 1.0  # manual: f_colour / f_depth
+    du: float = 0.0  # manual: pixels
+    dv: float = 0.0
+    num_frames: int = 5  # auto: frames (evenly spread over the window) used for the fit
+
+
+@dataclasses.dataclass
+class RansacConf:
+    num_hypotheses: int = 512  # 3-point samples per frame
+    threshold_m: float = 0.02  # inlier distance, metres
+    lo_iterations: int = 2  # local-optimisation refits
+    min_inliers: int = 6  # below: the frame has no pose
+    seed: int = 0  # JAX PRNG seed (frame k uses fold_in(seed, k))
+
+
+@dataclasses.dataclass
+class RelativePoseConf:
+    data_dir: str = MISSING  # folder in the 7-Scenes / tsdf-fusion layout
+    depth_scale: float = 1e-3  # metres per raw depth unit (7-Scenes: millimetres)
+    first: int | None = None  # first frame number to use (inclusive; null = from the start)
+    last: int | None = None  # last frame number (inclusive; null = to the end)
+    stride: int = 1  # use every stride-th frame
+    mode: str = "auto"  # direct (to frame 0) | chain (to the previous frame) | auto
+    chain_min_inliers: int = 30  # auto: fewer direct inliers than this -> chain instead
+    matcher: MatcherConf = dataclasses.field(default_factory=MatcherConf)
+    depth: DepthConf = dataclasses.field(default_factory=DepthConf)
+    registration: RegistrationConf = dataclasses.field(default_factory=RegistrationConf)
+    ransac: RansacConf = dataclasses.field(default_factory=RansacConf)
+    baseline: bool = True  # also run the plain SIFT baseline on the same frames
+    plot: bool = True  # write errors.png
+
+
+ConfigStore.instance().store(name="relative_pose_schema", node=RelativePoseConf)
+
+
+# ---------------------------------------------------------------------------------------------
+# Estimation
+# ---------------------------------------------------------------------------------------------
+
+_PAD = 256  # matches are padded to a multiple of this so RANSAC compiles for few shapes
+
+
+@jax.jit(static_argnames=("num_hypotheses", "lo_iterations", "min_inliers"))
+def _ransac(key, P, Q, valid, threshold, *, num_hypotheses, lo_iterations, min_inliers):
+    return ransac_kabsch(key, P, Q, valid, num_hypotheses=num_hypotheses, threshold=threshold,
+                         lo_iterations=lo_iterations, min_inliers=min_inliers)  # fmt: skip
+
+
+def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacConf):
+    """RANSAC-Kabsch on padded arrays -> (T (4, 4) float64 mapping P to Q, inliers (N,), ok)."""
+    n = P.shape[0]
+    m = max(_PAD, -(-n // _PAD) * _PAD)
+    Pp = np.zeros((m, 3), np.float32)
+    Qp = np.zeros((m, 3), np.float32)
+    vp = np.zeros(m, bool)
+    Pp[:n], Qp[:n], vp[:n] = P, Q, valid
+    res = _ransac(key, jnp.asarray(Pp), jnp.asarray(Qp), jnp.asarray(vp), rc.threshold_m,
+                  num_hypotheses=rc.num_hypotheses, lo_iterations=rc.lo_iterations,
+                  min_inliers=rc.min_inliers)  # fmt: skip
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(res.pose.R, np.float64)
+    T[:3, 3] = np.asarray(res.pose.t, np.float64)
+    return T, np.asarray(res.inliers)[:n], bool(res.ok)
+
+
+@dataclasses.dataclass
+class Estimator:
+    """One configured estimator: matcher + depth sampling + RANSAC (+ registration)."""
+
+    matcher: object
+    depth_kwargs: dict
+    ransac: RansacConf
+    intrinsics: Intrinsics  # of the colour image, after registration
+    registration: DepthRegistration
+    depth_intrinsics: Intrinsics  # of the raw depth maps
+    mode: str = "direct"
+    chain_min_inliers: int = 30
+
+    def prepare(self, frame):
+        depth = self.registration.warp_depth(frame.depth, self.depth_intrinsics)
+        return self.matcher.detect(frame.rgb), depth
+
+    def pair(self, key, a, b):
+        """(features, depth) of frames a and b -> (T_b_a (4, 4), num_inliers, num_matches, ok)."""
+        fa, da = a
+        fb, db = b
+        m = self.matcher.match_features(fa, fb)
+        if len(m) < 3:
+            return np.eye(4), 0, len(m), False
+        za, va = sample_depth(da, m.kpts0, **self.depth_kwargs)
+        zb, vb = sample_depth(db, m.kpts1, **self.depth_kwargs)
+        Pa, _ = back_project(m.kpts0, za, self.intrinsics)
+        Pb, _ = back_project(m.kpts1, zb, self.intrinsics)
+        T, inl, ok = fit_pose(key, Pa, Pb, va & vb, self.ransac)
+        return T, int(inl.sum()), len(m), ok
+
+    def run(self, frames) -> list[dict]:
+        """Poses of frames[k] relative to frames[0] -> per-frame dicts (k = 0 included)."""
+        base_key = jax.random.key(self.ransac.seed)
+        prep = [self.prepare(f) for f in frames]
+        out = [dict(T=np.eye(4), num_inliers=-1, num_matches=-1, ok=True, chained=False)]
+        for k in range(1, len(frames)):
+            key = jax.random.fold_in(base_key, k)
+            chained = False
+            if self.mode == "chain" and k > 1:
+                T, n_in, n_m, ok = self.pair(key, prep[k - 1], prep[k])
+                T, chained = T @ out[k - 1]["T"], True
+            else:
+                T, n_in, n_m, ok = self.pair(key, prep[0], prep[k])
+                if self.mode == "auto" and k > 1 and (not ok or n_in < self.chain_min_inliers):
+                    key2 = jax.random.fold_in(key, 1)
+                    T2, n2, m2, ok2 = self.pair(key2, prep[k - 1], prep[k])
+                    if ok2 and n2 > n_in:
+                        T, n_in, n_m, ok, chained = T2 @ out[k - 1]["T"], n2, m2, ok2, True
+            out.append(dict(T=T, num_inliers=n_in, num_matches=n_m, ok=ok, chained=chained))
+        return out
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error deg = angle of R_est R_gtᵀ, translation error m = ‖t_est − t_gt‖)."""
+    dR = T_est[:3, :3] @ T_gt[:3, :3].T
+    c = np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c))), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+
+
+def summary(values: np.ndarray) -> dict:
+    return {"median": float(np.median(values)), "p90": float(np.percentile(values, 90))}
+
+
+def baseline_estimator(folder) -> Estimator:
+    """The plain pipeline the acceptance compares against (fixed, not configurable)."""
+    return Estimator(
+        matcher=make_matcher("sift", ratio=0.85),
+        depth_kwargs={"method": "nearest"},
+        ransac=RansacConf(num_hypotheses=512, threshold_m=0.02, lo_iterations=2, min_inliers=6),
+        intrinsics=folder.intrinsics,
+        registration=DepthRegistration(),
+        depth_intrinsics=folder.intrinsics,
+        mode="direct",
+    )
+
+
+def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, dict]:
+    rc = cfg.registration
+    info: dict = {"mode": rc.mode}
+    if rc.mode == "none":
+        reg = DepthRegistration()
+    elif rc.mode == "manual":
+        reg = DepthRegistration(rc.scale, rc.du, rc.dv)
+    elif rc.mode == "auto":
+        n = len(frames)
+        pick = np.unique(np.linspace(0, n - 1, min(rc.num_frames, n)).round().astype(int))
+        reg, fit = estimate_depth_registration(
+            [frames[i].rgb for i in pick], [frames[i].depth for i in pick], folder.intrinsics
+        )
+        info.update(fit)
+    else:
+        raise ValueError(f"registration.mode must be auto, none or manual, got {rc.mode!r}")
+    info.update(scale=reg.scale, du=reg.du, dv=reg.dv)
+    mc = cfg.matcher
+    if mc.name == "sift":
+        matcher = make_matcher("sift", ratio=mc.ratio, mutual=mc.mutual,
+                               max_features=mc.max_features)  # fmt: skip
+    elif mc.name == "orb":
+        matcher = make_matcher("orb", ratio=mc.ratio, max_features=mc.max_features or 2000)
+    else:
+        matcher = make_matcher(mc.name, top_k=mc.top_k)
+    dc = cfg.depth
+    depth_kwargs = dict(method=dc.method, window=dc.window, edge_threshold=dc.edge_threshold,
+                        min_depth=dc.min_depth, max_depth=dc.max_depth)  # fmt: skip
+    if cfg.mode not in ("direct", "chain", "auto"):
+        raise ValueError(f"mode must be direct, chain or auto, got {cfg.mode!r}")
+    est = Estimator(matcher, depth_kwargs, cfg.ransac, reg.colour_intrinsics(folder.intrinsics),
+                    reg, folder.intrinsics, cfg.mode, cfg.chain_min_inliers)  # fmt: skip
+    return est, info
+
+
+def evaluate(results: list[dict], folder) -> np.ndarray:
+    """(T, 2) rotation (deg), translation (m) errors; row 0 is the reference (0, 0)."""
+    return np.array(
+        [pose_errors(r["T"], folder.relative_pose(k, 0)) for k, r in enumerate(results)]
+    )
+
+
+def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
+    folder = read_rgbd_folder(cfg.data_dir, depth_scale=cfg.depth_scale, first=cfg.first,
+                              last=cfg.last, stride=cfg.stride, require_poses=True)  # fmt: skip
+    if len(folder) < 2:
+        raise ValueError(f"need at least 2 frames, got {len(folder)} in {folder.root}")
+    frames = [folder.frame(k) for k in range(len(folder))]
+    t0 = time.perf_counter()
+    est, reg_info = make_estimator(cfg, folder, frames)
+    ours = est.run(frames)
+    t_ours = time.perf_counter() - t0
+    err = evaluate(ours, folder)
+    metrics = {
+        "rotation_error_deg": summary(err[1:, 0]),
+        "translation_error_m": summary(err[1:, 1]),
+        "num_frames": len(frames),
+        "frame_ids": [folder.ids[0], folder.ids[-1]],
+        "stride": cfg.stride,
+        "failed_frames": int(sum(not r["ok"] for r in ours[1:])),
+        "chained_frames": int(sum(r["chained"] for r in ours[1:])),
+        "mean_inliers": float(np.mean([r["num_inliers"] for r in ours[1:]])),
+        "registration": reg_info,
+        "seconds": t_ours,
+    }
+    log.info("ours: rot %s deg, trans %s m", metrics["rotation_error_deg"],
+             metrics["translation_error_m"])  # fmt: skip
+    base_err = None
+    if cfg.baseline:
+        t0 = time.perf_counter()
+        base = baseline_estimator(folder).run(frames)
+        base_err = evaluate(base, folder)
+        metrics["baseline"] = {
+            "description": "SIFT + ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch",
+            "rotation_error_deg": summary(base_err[1:, 0]),
+            "translation_error_m": summary(base_err[1:, 1]),
+            "mean_inliers": float(np.mean([r["num_inliers"] for r in base[1:]])),
+            "seconds": time.perf_counter() - t0,
+        }
+        metrics["ratio_to_baseline"] = {
+            "rotation_median": metrics["rotation_error_deg"]["median"]
+            / max(metrics["baseline"]["rotation_error_deg"]["median"], 1e-12),
+            "translation_median": metrics["translation_error_m"]["median"]
+            / max(metrics["baseline"]["translation_error_m"]["median"], 1e-12),
+        }
+        log.info("baseline: rot %s deg, trans %s m; ratios %s",
+                 metrics["baseline"]["rotation_error_deg"],
+                 metrics["baseline"]["translation_error_m"], metrics["ratio_to_baseline"])  # fmt: skip
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "per_frame.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        head = ["k", "frame_id", "rotation_error_deg", "translation_error_m", "num_matches",
+                "num_inliers", "ok", "chained"]  # fmt: skip
+        if base_err is not None:
+            head += ["baseline_rotation_error_deg", "baseline_translation_error_m"]
+        w.writerow(head)
+        for k, r in enumerate(ours):
+            row = [k, folder.ids[k], f"{err[k, 0]:.6f}", f"{err[k, 1]:.6f}", r["num_matches"],
+                   r["num_inliers"], int(r["ok"]), int(r["chained"])]  # fmt: skip
+            if base_err is not None:
+                row += [f"{base_err[k, 0]:.6f}", f"{base_err[k, 1]:.6f}"]
+            w.writerow(row)
+    metrics["config"] = OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+    with open(out_dir / "metrics.json", "w") as fh:
+        json.dump(metrics, fh, indent=2)
+    if cfg.plot:
+        plot_errors(out_dir / "errors.png", folder.ids, err, base_err)
+    return metrics
+
+
+def plot_errors(path: Path, ids, err: np.ndarray, base_err: np.ndarray | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5), constrained_layout=True)
+    for a, col, lab in ((ax[0], 0, "rotation error [deg]"), (ax[1], 1, "translation error [m]")):
+        a.plot(ids, err[:, col], "o-", ms=3, label="ours")
+        if base_err is not None:
+            a.plot(ids, base_err[:, col], "s--", ms=3, label="baseline (SIFT, nearest depth)")
+        a.set_xlabel("frame")
+        a.set_ylabel(lab)
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.suptitle("pose relative to the first frame vs. the folder's poses")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="relative_pose")
+def main(cfg) -> None:
+    conf: RelativePoseConf = OmegaConf.to_object(cfg)
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    m = run_experiment(conf, out_dir)
+    print(json.dumps({k: m[k] for k in ("rotation_error_deg", "translation_error_m")}, indent=1))
+    if "ratio_to_baseline" in m:
+        print("ratio to baseline:", json.dumps(m["ratio_to_baseline"]))
+    print(f"wrote {out_dir}/metrics.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""Per-frame relative pose from 3-D correspondences: RANSAC-KU (+ optional ray-aware refinement).
+
+One jitted function serves identification (vmapped over frames) and the servo loop (one frame a
+step). Correspondence sets are padded to a fixed bucket size so that a changing number of
+tracked points (lost tracks, re-acquisition) does not trigger recompilation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kpservo.geometry import Pose, ransac_kabsch
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimatorConfig:
+    """RANSAC-KU settings (plain values).
+
+    Attributes:
+        num_hypotheses: minimal 3-point hypotheses per frame.
+        threshold_m: inlier threshold on the 3-D residual ‖Q − (R P + t)‖, metres. Depth noise of
+            σ = 2 % at 1 m sampled with a 5×5 median leaves ~4 mm per point; 2 cm keeps
+            those and rejects gross outliers.
+        min_inliers: fewer inliers than this make the estimate untrustworthy (``ok=False``).
+        refine: "ray" (covariance-weighted Gauss–Newton after RANSAC; see
+            kpservo.geometry.refine) or "none" (plain KU on the inliers, the paper's baseline).
+        depth_sigma_rel: depth noise σ/z assumed by the ray-aware refinement.
+        pixel_sigma_px: keypoint noise σ assumed by the ray-aware refinement, pixels.
+    """
+
+    num_hypotheses: int = 256
+    threshold_m: float = 0.02
+    min_inliers: int = 8
+    refine: str = "ray"
+    depth_sigma_rel: float = 0.02
+    pixel_sigma_px: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.num_hypotheses < 1:
+            raise ValueError(f"num_hypotheses must be >= 1, got {self.num_hypotheses}")
+        if not self.threshold_m > 0:
+            raise ValueError(f"threshold_m must be positive, got {self.threshold_m}")
+        if self.min_inliers < 3:
+            raise ValueError(
+                f"min_inliers must be >= 3 (a pose needs 3 points), got {self.min_inliers}"
+            )
+        if self.refine not in ("ray", "none"):
+            raise ValueError(f"refine must be 'ray' or 'none', got {self.refine!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """NumPy view of one frame's estimate.
+
+    Attributes:
+        R: (3, 3), t: (3,) metres: p_k = R p_0 + t.
+        inliers: (N,) bool over the given correspondences.
+        num_inliers: int. rms: inlier residual RMS, metres. ok: trustworthy.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    num_inliers: int
+    rms: float
+    ok: bool
+
+
+def bucket_size(n: int, minimum: int = 64) -> int:
+    """Smallest power of two ≥ max(n, minimum): pad sizes that bound recompilation."""
+    size = minimum
+    while size < n:
+        size *= 2
+    return size
+
+
+def _pad(x: np.ndarray, size: int, fill: float = 0.0) -> np.ndarray:
+    out = np.full((size,) + x.shape[1:], fill, dtype=x.dtype)
+    out[: x.shape[0]] = x
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _estimate(key, P0, P, valid, uv0, uv, intr, cfg: PoseEstimatorConfig):
+    res = ransac_kabsch(
+        key,
+        P0,
+        P,
+        valid,
+        num_hypotheses=cfg.num_hypotheses,
+        threshold=cfg.threshold_m,
+    )
+    pose = res.pose
+    if cfg.refine == "ray":
+        from kpservo.geometry.refine import refine_pose_ray_aware
+
+        pose = refine_pose_ray_aware(
+            pose,
+            P0,
+            P,
+            res.inliers,
+            depth_sigma_rel=cfg.depth_sigma_rel,
+            pixel_sigma_px=cfg.pixel_sigma_px,
+            intrinsics=intr,
+        )
+    ok = res.ok & (res.num_inliers >= cfg.min_inliers)
+    return pose, res.inliers, res.num_inliers, res.rms, ok
+
+
+class PoseEstimator:
+    """Jitted RANSAC-KU against fixed reference points, with padding to bucket sizes.
+
+    Args:
+        cfg: PoseEstimatorConfig.
+        intrinsics: (4,) [fx, fy, cx, cy] for the ray-aware refinement.
+        seed: base of the per-call JAX keys (call k uses fold_in(seed, k): reproducible).
+    """
+
+    def __init__(self, cfg: PoseEstimatorConfig, intrinsics: np.ndarray, seed: int = 0) -> None:
+        self.cfg = cfg
+        self.intr = jnp.asarray(intrinsics, jnp.float32)
+        self._key = jax.random.key(seed)
+        self._calls = 0
+
+    def __call__(self, P0: np.ndarray, P: np.ndarray, valid: np.ndarray) -> PoseEstimate:
+        """P0, P: (N, 3) metres (reference / current), valid: (N,) bool -> PoseEstimate."""
+        P0 = np.asarray(P0, np.float32)
+        P = np.asarray(P, np.float32)
+        valid = np.asarray(valid, bool) & np.all(np.isfinite(P), 1) & np.all(np.isfinite(P0), 1)
+        n = P0.shape[0]
+        if P.shape != (n, 3) or valid.shape != (n,):
+            raise ValueError(f"P0 {P0.shape}, P {P.shape}, valid {valid.shape} do not match")
+        size = bucket_size(n)
+        key = jax.random.fold_in(self._key, self._calls)
+        self._calls += 1
+        P0p = _pad(np.where(valid[:, None], P0, 0.0), size)
+        Pp = _pad(np.where(valid[:, None], P, 0.0), size)
+        vp = _pad(valid, size, False)
+        zeros = jnp.zeros((size, 2), jnp.float32)
+        pose, inl, nin, rms, ok = _estimate(key, P0p, Pp, vp, zeros, zeros, self.intr, self.cfg)
+        R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+        return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
+
+    def batch(self, P0: np.ndarray, P: np.ndarray, valid: np.ndarray) -> list[PoseEstimate]:
+        """Frames at once: P0 (N, 3), P (T, N, 3), valid (T, N) -> T estimates (vmapped)."""
+        T, n = valid.shape
+        size = bucket_size(n)
+        P0 = np.asarray(P0, np.float32)
+        P = np.asarray(P, np.float32)
+        valid = np.asarray(valid, bool) & np.all(np.isfinite(P), 2) & np.all(np.isfinite(P0), 1)
+        P0p = _pad(np.where(np.all(np.isfinite(P0), 1)[:, None], P0, 0.0), size)
+        Pp = np.stack([_pad(np.where(valid[k][:, None], P[k], 0.0), size) for k in range(T)])
+        vp = np.stack([_pad(valid[k], size, False) for k in range(T)])
+        keys = jax.random.split(jax.random.fold_in(self._key, 10_000_019 + self._calls), T)
+        self._calls += 1
+        zeros = jnp.zeros((size, 2), jnp.float32)
+        fn = jax.vmap(
+            lambda k, p, v: _estimate(k, jnp.asarray(P0p), p, v, zeros, zeros, self.intr, self.cfg)
+        )
+        pose, inl, nin, rms, ok = fn(keys, jnp.asarray(Pp), jnp.asarray(vp))
+        out = []
+        for k in range(T):
+            out.append(
+                PoseEstimate(
+                    np.asarray(pose.R[k], np.float64),
+                    np.asarray(pose.t[k], np.float64),
+                    np.asarray(inl[k])[:n],
+                    int(nin[k]),
+                    float(rms[k]),
+                    bool(ok[k]),
+                )
+            )
+        return out
+
+
+def pose_of(est: PoseEstimate) -> Pose:
+    return Pose(jnp.asarray(est.R, jnp.float32), jnp.asarray(est.t, jnp.float32))

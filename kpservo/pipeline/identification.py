@@ -1,0 +1,393 @@
+"""Identification stage (paper Section II-A): excite, record, track, pose, configuration space, M.
+
+Runs on any ``RGBDSource`` + ``Actuator`` pair (the simulated T-shape, the RVR+ twin, a replayed
+recording, the real robot): the method never learns where its correspondences come from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_report
+from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
+from kpservo.pipeline.protocols import Actuator, RGBDSource
+from kpservo.vision.camera import Intrinsics, RGBDFrame, frame_points
+from kpservo.vision.motion import discover_moving_keypoints, motion_union
+from kpservo.vision.trackers import make_tracker
+
+FORMAT = "kpservo.identification"
+VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthSamplingConfig:
+    """How depth is read at a keypoint (see kpservo.vision.camera.sample_depth).
+
+    Attributes:
+        method: "nearest", "bilinear" or "median".
+        window: median window, pixels (odd). A 5×5 median cuts i.i.d. depth noise ~4×.
+        edge_threshold: reject samples whose window spans more than this fraction of z.
+    """
+
+    method: str = "median"
+    window: int = 5
+    edge_threshold: float | None = None
+
+    def kwargs(self) -> dict:
+        return {"method": self.method, "window": self.window, "edge_threshold": self.edge_threshold}
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentificationConfig:
+    """Settings of the identification stage (plain values; every field documented).
+
+    Attributes:
+        tracker: temporal tracker name ("lk", "cotracker3").
+        max_seeds: keypoints seeded over the whole first image.
+        min_displacement_px: a seed is on the body if it moves at least this far (paper: 10 px).
+        depth: depth sampling at keypoints.
+        estimator: RANSAC-KU settings.
+        ratio_threshold: σ_d/σ_{d+1} rank threshold (paper: 10).
+        translation_origin: "pivot" (pivot-compensated translations) or "raw" (paper's KU t).
+        robust_fit: fit M with a Huber loss (IRLS) instead of plain least squares.
+        seed: base of the RANSAC keys.
+    """
+
+    tracker: str = "lk"
+    max_seeds: int = 1000
+    min_displacement_px: float = 10.0
+    depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
+    estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
+    ratio_threshold: float = 10.0
+    translation_origin: str = "pivot"
+    robust_fit: bool = False
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class Identification:
+    """What the identification stage learned, and what the servo stage needs of it.
+
+    Attributes:
+        space: ConfigSpace (fixed-shape; ``space.d_t``, ``space.d_r`` for people).
+        M: (d, m) input map q̇ = M u over the active configuration entries.
+        fit: diagnostics of the M fit (cond, residual_rms, rank, ok as Python values).
+        dt: control interval, seconds.
+        reference: I_0 (rgb, depth, intrinsics) the poses are relative to.
+        body_mask: (H, W) bool, where the body is in I_0 (matching is restricted to it).
+        motion_mask: (H, W) bool, everywhere the body went during the excitation.
+        uv0: (N, 2) the moving keypoints in I_0. P0: (N, 3) their 3-D positions, valid0 (N,).
+        commands: (T, m) the excitation. rotations (T+1, 3, 3), translations (T+1, 3),
+            pose_ok (T+1,), num_inliers (T+1,), q (T+1, 6): per-frame estimates.
+        timings: seconds per sub-stage.
+    """
+
+    space: ConfigSpace
+    M: np.ndarray
+    fit: dict
+    dt: float
+    reference: RGBDFrame
+    body_mask: np.ndarray
+    motion_mask: np.ndarray
+    uv0: np.ndarray
+    P0: np.ndarray
+    valid0: np.ndarray
+    commands: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    pose_ok: np.ndarray
+    num_inliers: np.ndarray
+    q: np.ndarray
+    timings: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def dims(self) -> tuple[int, int]:
+        return self.space.d_t, self.space.d_r
+
+    # ---- persistence --------------------------------------------------------------------
+
+    def save(self, path: str | Path) -> Path:
+        """Write one versioned ``.npz`` (arrays + a JSON header with a content checksum)."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        arrays = _to_arrays(self)
+        header = {
+            "format": FORMAT,
+            "version": VERSION,
+            "fit": self.fit,
+            "dt": self.dt,
+            "timings": self.timings,
+            "translation_origin": self.space.translation_origin,
+            "intrinsics": dataclasses.asdict(self.reference.intrinsics),
+            "reference_timestamp": self.reference.timestamp,
+            "checksum": _checksum(arrays),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, __header__=np.array(json.dumps(header)), **arrays)
+        tmp.replace(path)
+        return path
+
+    @staticmethod
+    def load(path: str | Path) -> Identification:
+        """Read a file written by ``save``; a wrong, truncated or corrupt file is a clear error."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"identification file not found: {path}")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, OSError
+            raise ValueError(f"{path}: not a readable identification file ({exc})") from exc
+        if "__header__" not in data:
+            raise ValueError(f"{path}: no kpservo header (not an identification file)")
+        try:
+            header = json.loads(str(data.pop("__header__")))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: corrupt header ({exc})") from exc
+        if header.get("format") != FORMAT:
+            raise ValueError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
+        if header.get("version") != VERSION:
+            raise ValueError(
+                f"{path}: version {header.get('version')} not supported (this build reads {VERSION})"
+            )
+        if header.get("checksum") != _checksum(data):
+            raise ValueError(f"{path}: checksum mismatch (file corrupt or edited)")
+        return _from_arrays(data, header)
+
+
+_SPACE_FIELDS = [f.name for f in dataclasses.fields(ConfigSpace) if f.name != "translation_origin"]
+_ARRAY_FIELDS = (
+    "M", "body_mask", "motion_mask", "uv0", "P0", "valid0", "commands", "rotations",
+    "translations", "pose_ok", "num_inliers", "q",
+)  # fmt: skip
+
+
+def _to_arrays(ident: Identification) -> dict[str, np.ndarray]:
+    out = {f"space.{k}": np.asarray(getattr(ident.space, k)) for k in _SPACE_FIELDS}
+    out.update({k: np.asarray(getattr(ident, k)) for k in _ARRAY_FIELDS})
+    out["reference.rgb"] = ident.reference.rgb
+    out["reference.depth"] = ident.reference.depth
+    return out
+
+
+def _checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(k.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _from_arrays(data: dict[str, np.ndarray], header: dict) -> Identification:
+    missing = [f"space.{k}" for k in _SPACE_FIELDS if f"space.{k}" not in data]
+    missing += [k for k in _ARRAY_FIELDS + ("reference.rgb", "reference.depth") if k not in data]
+    if missing:
+        raise ValueError(f"identification file lacks {missing}")
+    space = ConfigSpace(
+        **{k: jnp.asarray(data[f"space.{k}"]) for k in _SPACE_FIELDS},
+        translation_origin=header["translation_origin"],
+    )
+    intr = Intrinsics(**header["intrinsics"])
+    ref = RGBDFrame(
+        data["reference.rgb"], data["reference.depth"], intr, header["reference_timestamp"], 0
+    )
+    kw = {k: data[k] for k in _ARRAY_FIELDS}
+    return Identification(
+        space=space,
+        fit=header["fit"],
+        dt=header["dt"],
+        reference=ref,
+        timings=header["timings"],
+        **kw,
+    )
+
+
+# ---- the stage ------------------------------------------------------------------------
+
+
+def record_excitation(
+    source: RGBDSource,
+    actuator: Actuator,
+    commands: np.ndarray,
+    dt: float,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    on_frame: Callable[[RGBDFrame, np.ndarray | None], None] | None = None,
+) -> list[RGBDFrame]:
+    """Capture I_0, then apply each command for dt and capture: T+1 frames for T commands.
+
+    The actuator is stopped at the end and on any error.
+    """
+    commands = np.asarray(commands, np.float64)
+    if commands.ndim != 2 or commands.shape[1] != actuator.num_inputs:
+        raise ValueError(f"commands must be (T, {actuator.num_inputs}), got {commands.shape}")
+    frames = [source.capture()]
+    if on_frame:
+        on_frame(frames[0], None)
+    try:
+        for k, u in enumerate(commands):
+            actuator.apply(u, dt)
+            frames.append(source.capture())
+            if on_frame:
+                on_frame(frames[-1], u)
+            if progress:
+                progress(k + 1, len(commands))
+    finally:
+        actuator.stop()
+    return frames
+
+
+def identify_from_frames(
+    frames: Sequence[RGBDFrame],
+    commands: np.ndarray,
+    dt: float,
+    cfg: IdentificationConfig | None = None,
+) -> Identification:
+    """Frames I_0..I_T and commands u_0..u_{T−1} -> Identification (no hardware involved)."""
+    cfg = cfg or IdentificationConfig()
+    commands = np.asarray(commands, np.float64)
+    T = len(frames) - 1
+    if commands.shape[0] != T:
+        raise ValueError(
+            f"{len(frames)} frames need {len(frames) - 1} commands, got {commands.shape[0]}"
+        )
+    if T < 3:
+        raise ValueError(f"identification needs at least 3 commands, got {T}")
+    timings = {}
+    images = [f.rgb for f in frames]
+
+    t0 = time.perf_counter()
+    moving = discover_moving_keypoints(
+        images,
+        tracker=make_tracker(cfg.tracker),
+        max_seeds=cfg.max_seeds,
+        min_displacement_px=cfg.min_displacement_px,
+        min_visible_fraction=0.0,
+    )
+    timings["track_s"] = time.perf_counter() - t0
+    n = moving.uv0.shape[0]
+    if n < 3:
+        raise ValueError(
+            f"only {n} moving keypoints found (need ≥ 3): is the body textured and did it move "
+            f"≥ {cfg.min_displacement_px} px?"
+        )
+
+    t0 = time.perf_counter()
+    P = np.zeros((T + 1, n, 3), np.float32)
+    valid = np.zeros((T + 1, n), bool)
+    for k, f in enumerate(frames):
+        P[k], valid[k] = frame_points(f, moving.tracks[k], **cfg.depth.kwargs())
+    valid &= moving.visible
+    est = PoseEstimator(cfg.estimator, frames[0].intrinsics.as_array(), seed=cfg.seed)
+    ests = est.batch(P[0], P, valid & valid[0][None])
+    timings["pose_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    R = np.stack([e.R for e in ests]).astype(np.float32)
+    t = np.stack([e.t for e in ests]).astype(np.float32)
+    ok = np.array([e.ok for e in ests])
+    if ok.sum() < max(3, T // 2):
+        raise ValueError(
+            f"pose estimation failed in {int((~ok).sum())} of {T + 1} frames: too few keypoints "
+            "tracked with valid depth"
+        )
+    centroid = P[0][valid[0]].mean(axis=0)
+    space = discover_config_space(
+        jnp.asarray(R),
+        jnp.asarray(t),
+        ratio_threshold=cfg.ratio_threshold,
+        translation_origin=cfg.translation_origin,
+        ref_centroid=jnp.asarray(centroid),
+        valid=jnp.asarray(ok),
+    )
+    q = np.asarray(space.to_configs(jnp.asarray(R), jnp.asarray(t)))
+    qd = np.asarray(space.trim(jnp.asarray(q)))
+    step_ok = ok[:-1] & ok[1:]
+    fit = fit_input_map_report(
+        jnp.asarray(qd), jnp.asarray(commands, jnp.float32), dt, valid=jnp.asarray(step_ok),
+        robust=cfg.robust_fit,
+    )  # fmt: skip
+    timings["identify_s"] = time.perf_counter() - t0
+    fit_info = {
+        "cond": float(fit.cond),
+        "residual_rms": float(fit.residual_rms),
+        "rank": int(fit.rank),
+        "ok": bool(fit.ok),
+        "num_samples": int(fit.num_samples),
+    }
+    union = motion_union(images)
+    body0 = _body_mask(frames[0], moving.uv0)
+    return Identification(
+        space=space,
+        M=np.asarray(fit.M, np.float64),
+        fit=fit_info,
+        dt=float(dt),
+        reference=frames[0],
+        body_mask=body0,
+        motion_mask=union | body0,
+        uv0=moving.uv0,
+        P0=P[0],
+        valid0=valid[0],
+        commands=commands,
+        rotations=R,
+        translations=t,
+        pose_ok=ok,
+        num_inliers=np.array([e.num_inliers for e in ests]),
+        q=q,
+        timings=timings,
+    )
+
+
+def _body_mask(frame: RGBDFrame, uv: np.ndarray, dilate_px: int = 12) -> np.ndarray:
+    """The body's region in I_0: convex hull of its moving keypoints, dilated."""
+    import cv2
+
+    h, w = frame.depth.shape
+    mask = np.zeros((h, w), np.uint8)
+    if uv.shape[0] >= 3:
+        hull = cv2.convexHull(np.round(uv).astype(np.int32).reshape(-1, 1, 2))
+        cv2.fillConvexPoly(mask, hull, 1)
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        mask = cv2.dilate(mask, k)
+    return mask.astype(bool)
+
+
+def run_identification(
+    source: RGBDSource,
+    actuator: Actuator,
+    commands: np.ndarray,
+    dt: float,
+    cfg: IdentificationConfig | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    on_frame: Callable[[RGBDFrame, np.ndarray | None], None] | None = None,
+) -> tuple[Identification, list[RGBDFrame]]:
+    """Excite and record (``record_excitation``), then ``identify_from_frames``."""
+    t0 = time.perf_counter()
+    frames = record_excitation(source, actuator, commands, dt, progress=progress, on_frame=on_frame)
+    record_s = time.perf_counter() - t0
+    ident = identify_from_frames(frames, commands, dt, cfg)
+    ident.timings["record_s"] = record_s
+    return ident, frames
+
+
+def configs_from_poses(space: ConfigSpace, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(T, 3, 3), (T, 3) -> (T, 6) configurations (vmapped ``to_config``)."""
+    return np.asarray(
+        jax.vmap(space.to_config)(jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32))
+    )

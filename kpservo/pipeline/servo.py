@@ -1,0 +1,369 @@
+"""Deployment stage (paper Section II-B): goal and start by re-identification, then a PD loop
+in the identified configuration space while tracking keypoints.
+
+Each step: control → apply → capture → track S' → RANSAC-KU against P_0 → q → convergence.
+When the pose becomes untrustworthy (too few inliers, RANSAC ``ok=False``, tracks lost) the loop
+commands zero and re-acquires S' by matching against I_0 instead of driving blind; if that
+fails too it stops the actuator and reports why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kpservo.control.pd import make_pd_controller, pd_init, pd_step
+from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
+from kpservo.pipeline.identification import DepthSamplingConfig, Identification
+from kpservo.pipeline.protocols import Actuator, RGBDSource
+from kpservo.vision.camera import RGBDFrame, frame_points
+from kpservo.vision.matchers import make_matcher
+from kpservo.vision.trackers import make_tracker
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Decoupled PD in configuration space, u = M⁻¹(Kp e + Kd ė)/dt (per-step gains).
+
+    Attributes:
+        kp, kd: per-step gains on every configuration entry (paper: 0.2 and 0.3).
+        derivative_alpha: low-pass coefficient of ė in [0, 1) (0 = raw difference).
+        u_max: per-actuator limit (absolute, actuator units) or None for none.
+        tol_t_m, tol_r_deg: convergence tolerances on the *estimated* error.
+        hold_steps: the error must stay inside the tolerances this many steps.
+        max_steps: give up after this many control steps.
+        run_forever: stabilisation mode: never stop on convergence (until max_steps).
+    """
+
+    kp: float = 0.2
+    kd: float = 0.3
+    derivative_alpha: float = 0.5
+    u_max: tuple[float, ...] | None = None
+    tol_t_m: float = 0.003
+    tol_r_deg: float = 0.5
+    hold_steps: int = 5
+    max_steps: int = 300
+    run_forever: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kp < 0 or self.kd < 0:
+            raise ValueError(f"gains must be non-negative, got kp={self.kp}, kd={self.kd}")
+        if self.kp == 0:
+            raise ValueError("kp must be positive: with kp = 0 the loop never moves")
+        if not 0 <= self.derivative_alpha < 1:
+            raise ValueError(f"derivative_alpha must lie in [0, 1), got {self.derivative_alpha}")
+        if self.u_max is not None and any(not v > 0 for v in self.u_max):
+            raise ValueError(f"u_max entries must be positive, got {self.u_max}")
+        if not (self.tol_t_m > 0 and self.tol_r_deg > 0):
+            raise ValueError("tolerances must be positive")
+        if self.hold_steps < 1 or self.max_steps < 1:
+            raise ValueError("hold_steps and max_steps must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoConfig:
+    """Settings of the servo stage.
+
+    Attributes:
+        matcher: re-identification matcher for goal, start and re-acquisition ("sift", ...).
+        tracker: temporal tracker inside the loop ("lk").
+        depth: depth sampling at keypoints.
+        estimator: RANSAC-KU settings.
+        controller: PD settings.
+        q_filter_alpha: exponential smoothing of the measured q in [0, 1) (0 = off).
+        max_reacquire: consecutive failed re-acquisitions before the loop gives up.
+        max_frame_age_s: a frame older than this (vs the source clock of the previous
+            frame + dt) is not trusted.
+        seed: base of the RANSAC keys.
+    """
+
+    matcher: str = "sift"
+    tracker: str = "lk"
+    depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
+    estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
+    controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
+    q_filter_alpha: float = 0.0
+    max_reacquire: int = 3
+    max_frame_age_s: float = float("inf")
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.q_filter_alpha < 1:
+            raise ValueError(f"q_filter_alpha must lie in [0, 1), got {self.q_filter_alpha}")
+        if self.max_reacquire < 0:
+            raise ValueError("max_reacquire must be >= 0")
+
+
+@dataclasses.dataclass
+class Acquisition:
+    """Correspondences between I_0 and a frame, after RANSAC (the set S').
+
+    Attributes:
+        uv: (N', 2) pixels in the frame. P0: (N', 3) the same points in I_0, metres.
+        estimate: the pose of the frame relative to I_0. q: (6,) its configuration.
+        num_matches: matches before RANSAC.
+    """
+
+    uv: np.ndarray
+    P0: np.ndarray
+    estimate: PoseEstimate
+    q: np.ndarray
+    num_matches: int
+
+
+@dataclasses.dataclass
+class ServoResult:
+    """Outcome and per-step log of one servo run.
+
+    Attributes:
+        status: "converged", "max_steps" or "lost: <reason>".
+        converged: bool. steps: control steps taken.
+        q_goal: (6,) goal configuration. q_start: (6,).
+        log: per-step arrays: q (K, 6), u (K, m), error_t_m (K,), error_r_deg (K,),
+            num_inliers (K,), pose_ok (K,), reacquired (K,), step_s (K,) compute time per step,
+            and, where a truth callback was given, true_error_t_m / true_error_r_deg (K,).
+    """
+
+    status: str
+    converged: bool
+    steps: int
+    q_goal: np.ndarray
+    q_start: np.ndarray
+    log: dict[str, np.ndarray]
+
+
+class ConfigController:
+    """The PD law on the identified space, mapped to actuator commands (square M only)."""
+
+    def __init__(self, ident: Identification, cfg: ControllerConfig) -> None:
+        d_t, d_r = ident.dims
+        d = d_t + d_r
+        M = np.asarray(ident.M)
+        if M.shape[0] != d:
+            raise ValueError(f"M has {M.shape[0]} rows but the space has d = {d}")
+        if M.shape != (d, d):
+            raise ValueError(
+                f"the decoupled PD needs a square input map (d = m); got M {M.shape}. "
+                "Underactuated bodies (e.g. the RVR+) need a planner on top of the discovered space"
+            )
+        self.space = ident.space
+        self.num_inputs = d
+        u_max = np.inf if cfg.u_max is None else np.asarray(cfg.u_max, np.float32)
+        if cfg.u_max is not None and len(cfg.u_max) != d:
+            raise ValueError(f"u_max needs {d} entries, got {len(cfg.u_max)}")
+        u_max6 = u_max if np.ndim(u_max) == 0 else np.asarray(ident.space.pad(jnp.asarray(u_max)))
+        u_max6 = (
+            np.where(np.isfinite(u_max6) & (u_max6 > 0), u_max6, np.inf)
+            if np.ndim(u_max6)
+            else u_max6
+        )
+        self.params = make_pd_controller(
+            jnp.asarray(M, jnp.float32), ident.dt, d_t=d_t, kp=cfg.kp, kd=cfg.kd,
+            derivative_alpha=cfg.derivative_alpha, u_max=u_max6, tol_t=cfg.tol_t_m,
+            tol_r=np.radians(cfg.tol_r_deg), hold_steps=cfg.hold_steps, run_forever=cfg.run_forever,
+        )  # fmt: skip
+        self.state = pd_init(self.params)
+        self._step = jax.jit(pd_step)
+
+    def __call__(self, q: np.ndarray, q_goal: np.ndarray):
+        u6, self.state, info = self._step(
+            self.params, self.state, jnp.asarray(q, jnp.float32), jnp.asarray(q_goal, jnp.float32)
+        )
+        u = np.asarray(self.space.trim(u6), np.float64)
+        if not np.all(np.isfinite(u)):  # never send NaN to an actuator
+            u = np.zeros_like(u)
+        return u, info
+
+
+class Servo:
+    """The deployment stage on an RGB-D source and an actuator."""
+
+    def __init__(self, ident: Identification, cfg: ServoConfig | None = None) -> None:
+        self.ident = ident
+        self.cfg = cfg = cfg or ServoConfig()
+        self.matcher = make_matcher(cfg.matcher)
+        self.estimator = PoseEstimator(
+            cfg.estimator, ident.reference.intrinsics.as_array(), seed=cfg.seed
+        )
+        self._ref_features = self.matcher.detect(ident.reference.rgb, ident.body_mask)
+        self._ref_depth_kw = cfg.depth.kwargs()
+
+    # ---- re-identification ------------------------------------------------------------------
+
+    def acquire(self, frame: RGBDFrame) -> Acquisition | None:
+        """Match I_0 (inside the body mask) to ``frame``; RANSAC-KU; S' = the inliers."""
+        feats = self.matcher.detect(frame.rgb, None)
+        matches = self.matcher.match_features(self._ref_features, feats)
+        if len(matches) < 3:
+            return None
+        P0, v0 = frame_points(self.ident.reference, matches.kpts0, **self._ref_depth_kw)
+        P1, v1 = frame_points(frame, matches.kpts1, **self._ref_depth_kw)
+        est = self.estimator(P0, P1, v0 & v1)
+        if not est.ok:
+            return None
+        keep = est.inliers
+        q = self.config_of(est)
+        return Acquisition(matches.kpts1[keep], P0[keep], est, q, len(matches))
+
+    def config_of(self, est: PoseEstimate) -> np.ndarray:
+        return np.asarray(
+            self.ident.space.to_config(
+                jnp.asarray(est.R, jnp.float32), jnp.asarray(est.t, jnp.float32)
+            )
+        )
+
+    def goal_config(self, goal: RGBDFrame) -> np.ndarray:
+        """q* from a goal image; raises when it cannot be matched to I_0."""
+        acq = self.acquire(goal)
+        if acq is None:
+            raise RuntimeError("goal image could not be matched to the reference image I_0")
+        return acq.q
+
+    # ---- the loop -------------------------------------------------------------------------
+
+    def run(
+        self,
+        source: RGBDSource,
+        actuator: Actuator,
+        q_goal: np.ndarray,
+        *,
+        truth: Callable[[], tuple[float, float]] | None = None,
+        progress: Callable[[int, int], None] | None = None,
+        on_step: Callable[[int, RGBDFrame, dict], None] | None = None,
+    ) -> ServoResult:
+        """Servo from wherever the body is now to ``q_goal``.
+
+        Args:
+            truth: optional callback -> (true translation error m, rotation error deg) now;
+                logged only, never used for control.
+            on_step: called after every step with (k, frame, record) for logging.
+        """
+        cfg = self.cfg
+        ctl = ConfigController(self.ident, cfg.controller)
+        tracker = make_tracker(cfg.tracker)
+        log: dict[str, list] = {k: [] for k in (
+            "q", "u", "error_t_m", "error_r_deg", "num_inliers", "pose_ok", "reacquired",
+            "step_s", "true_error_t_m", "true_error_r_deg",
+        )}  # fmt: skip
+        q_goal = np.asarray(q_goal, np.float64)
+
+        frame = source.capture()
+        acq = self.acquire(frame)
+        if acq is None:
+            actuator.stop()
+            return ServoResult("lost: start image could not be matched to I_0", False, 0, q_goal,
+                               np.full(6, np.nan), {k: np.asarray(v) for k, v in log.items()})  # fmt: skip
+        tracker.reset(frame.rgb, acq.uv)
+        P0 = acq.P0
+        q = acq.q.copy()
+        q_start = q.copy()
+        failures = 0
+        status = "max_steps"
+        converged = False
+        k = 0
+        try:
+            for k in range(1, cfg.controller.max_steps + 1):
+                t_step = time.perf_counter()
+                u, info = ctl(q, q_goal)
+                actuator.apply(u, self.ident.dt)
+                t_cap = time.perf_counter()
+                prev_ts = frame.timestamp
+                frame = source.capture()
+                t_cap = time.perf_counter() - t_cap
+                uv, vis = tracker.step(frame.rgb)
+                P, valid = frame_points(frame, uv, **self._ref_depth_kw)
+                est = self.estimator(P0, P, valid & vis)
+                too_old = frame.timestamp - prev_ts > self.ident.dt + cfg.max_frame_age_s
+                reacquired = False
+                if not est.ok or too_old:
+                    actuator.stop()
+                    acq = None if too_old else self.acquire(frame)
+                    if acq is None:
+                        failures += 1
+                        if failures > cfg.max_reacquire:
+                            status = "lost: pose untrustworthy and re-acquisition failed"
+                            break
+                        self._record(
+                            log, q, np.zeros_like(u), info, est, False, t_step, t_cap, truth
+                        )
+                        continue
+                    tracker.reset(frame.rgb, acq.uv)
+                    P0, est, reacquired = acq.P0, acq.estimate, True
+                failures = 0
+                q_new = self.config_of(est)
+                a = cfg.q_filter_alpha
+                q = a * q + (1 - a) * q_new if a > 0 else q_new
+                self._record(log, q, u, info, est, reacquired, t_step, t_cap, truth)
+                if on_step:
+                    on_step(k, frame, {key: v[-1] for key, v in log.items()})
+                if progress:
+                    progress(k, cfg.controller.max_steps)
+                if bool(info.done):
+                    status, converged = "converged", True
+                    break
+        finally:
+            actuator.stop()
+        arrays = {key: np.asarray(v, np.float64) for key, v in log.items()}
+        return ServoResult(status, converged, k, q_goal, q_start, arrays)
+
+    @staticmethod
+    def _record(log, q, u, info, est, reacquired, t_step, t_cap, truth) -> None:
+        log["q"].append(np.asarray(q, np.float64))
+        log["u"].append(np.asarray(u, np.float64))
+        log["error_t_m"].append(float(info.error_t))
+        log["error_r_deg"].append(float(np.degrees(info.error_r)))
+        log["num_inliers"].append(est.num_inliers)
+        log["pose_ok"].append(est.ok)
+        log["reacquired"].append(reacquired)
+        # compute time of the step, without the actuator/capture (rendering in the sim)
+        log["step_s"].append(time.perf_counter() - t_step - t_cap)
+        if truth is not None:
+            et, er = truth()
+            log["true_error_t_m"].append(et)
+            log["true_error_r_deg"].append(er)
+
+
+def run_gt_servo(
+    ident: Identification,
+    actuator: Actuator,
+    true_config: Callable[[], np.ndarray],
+    q_goal: np.ndarray,
+    cfg: ControllerConfig,
+    *,
+    truth: Callable[[], tuple[float, float]] | None = None,
+) -> ServoResult:
+    """The same controller fed true configurations (paper Fig. 5's ground-truth baseline).
+
+    ``true_config()`` returns q (6,) of the true pose through the identified map f.
+    """
+    ctl = ConfigController(ident, cfg)
+    log: dict[str, list] = {k: [] for k in ("q", "u", "error_t_m", "error_r_deg",
+                                            "true_error_t_m", "true_error_r_deg")}  # fmt: skip
+    q = true_config()
+    q_start = q.copy()
+    status, converged, k = "max_steps", False, 0
+    try:
+        for k in range(1, cfg.max_steps + 1):
+            u, info = ctl(q, q_goal)
+            actuator.apply(u, ident.dt)
+            q = true_config()
+            log["q"].append(q)
+            log["u"].append(u)
+            log["error_t_m"].append(float(info.error_t))
+            log["error_r_deg"].append(float(np.degrees(info.error_r)))
+            if truth is not None:
+                et, er = truth()
+                log["true_error_t_m"].append(et)
+                log["true_error_r_deg"].append(er)
+            if bool(info.done):
+                status, converged = "converged", True
+                break
+    finally:
+        actuator.stop()
+    return ServoResult(status, converged, k, np.asarray(q_goal), q_start,
+                       {key: np.asarray(v, np.float64) for key, v in log.items()})  # fmt: skip

@@ -1,0 +1,177 @@
+"""End-to-end PBVS on the simulated T-shape: identification, servo, ground-truth baseline.
+
+The scene (plane orientation, start and goal) is drawn from one seed. Everything the method
+sees goes through the ``RGBDSource``/``Actuator`` protocols; ground truth is used only to score
+the run and to drive the ground-truth baseline controller (paper Fig. 5).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from kpservo.geometry import so3
+from kpservo.pipeline.identification import Identification, IdentificationConfig, run_identification
+from kpservo.pipeline.servo import Servo, ServoConfig, ServoResult, run_gt_servo
+from kpservo.sim.explore import ExploreConfig, explore
+from kpservo.sim.tshape import TShapeConfig, TShapeWorld
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """Start/goal draws of one T-shape scene.
+
+    Attributes:
+        start_fraction: start and goal joint positions are drawn uniformly within this fraction
+            of each joint's half range.
+        min_goal_distance_m: redraw a goal closer than this to the start (translation part).
+        min_goal_angle_deg: ...or whose hinge angle differs by less than this.
+    """
+
+    start_fraction: float = 0.6
+    min_goal_distance_m: float = 0.03
+    min_goal_angle_deg: float = 10.0
+
+
+@dataclasses.dataclass
+class TShapeRun:
+    """Everything one scene produced."""
+
+    ident: Identification
+    servo: ServoResult
+    gt_servo: ServoResult | None
+    q_start_joint: np.ndarray
+    q_goal_joint: np.ndarray
+    final_error: dict
+    gt_final_error: dict | None
+    timings: dict
+
+
+def draw_start_goal(
+    world: TShapeWorld, seed: int, cfg: SceneConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng([int(seed), 0x5E4F0])
+    lo, hi = world.joint_range[:, 0], world.joint_range[:, 1]
+    half = 0.5 * (hi - lo) * cfg.start_fraction
+    mid = 0.5 * (hi + lo)
+    start = rng.uniform(mid - half, mid + half)
+    for _ in range(1000):
+        goal = rng.uniform(mid - half, mid + half)
+        if (
+            np.linalg.norm(goal[:2] - start[:2]) >= cfg.min_goal_distance_m
+            and abs(np.degrees(goal[2] - start[2])) >= cfg.min_goal_angle_deg
+        ):
+            return start, goal
+    raise RuntimeError("could not draw a goal far enough from the start")
+
+
+def pose_error(world: TShapeWorld, T_goal, points_body: np.ndarray) -> tuple[float, float]:
+    """True error now vs the goal pose: (translation m, rotation deg).
+
+    Translation: RMS over the body's top-face points of their distance to where they are at the
+    goal (a material, frame-independent measure; for a pure translation it is the displacement).
+    Rotation: geodesic angle between the two body orientations.
+    """
+    T = world.body_pose_cam()
+    R, t = np.asarray(T.R), np.asarray(T.t)
+    Rg, tg = np.asarray(T_goal.R), np.asarray(T_goal.t)
+    d = points_body @ R.T + t - (points_body @ Rg.T + tg)
+    et = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    er = float(np.degrees(so3.angle(jnp.asarray(Rg.T @ R, jnp.float32))))
+    return et, er
+
+
+def run_tshape(
+    world_cfg: TShapeConfig,
+    ident_cfg: IdentificationConfig,
+    servo_cfg: ServoConfig,
+    *,
+    explore_cfg: ExploreConfig | None = None,
+    scene_cfg: SceneConfig | None = None,
+    identification: Identification | str | Path | None = None,
+    gt_baseline: bool = True,
+    logger=None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> TShapeRun:
+    """One scene end to end. ``identification`` reuses a saved identification (same world)."""
+    explore_cfg = explore_cfg or ExploreConfig(dt_s=world_cfg.dt_s)
+    scene_cfg = scene_cfg or SceneConfig()
+    timings: dict[str, float] = {}
+    with TShapeWorld(world_cfg) as world:
+        points_body = world.top_face_points(200, seed=1)
+        world.reset(qpos=np.zeros(3))
+        T_ref = world.body_pose_cam()
+        t0 = time.perf_counter()
+        if identification is None:
+            commands = explore(world_cfg.seed, world.joint_range, np.zeros(3), explore_cfg)
+
+            def on_frame(frame, u, _k=[0]):
+                if logger is not None:
+                    logger.frame("ident_step", _k[0], frame)
+                _k[0] += 1
+
+            ident, _ = run_identification(
+                world, world, commands, world_cfg.dt_s, ident_cfg,
+                progress=(lambda k, n: progress("identification", k, n)) if progress else None,
+                on_frame=on_frame,
+            )  # fmt: skip
+        elif isinstance(identification, Identification):
+            ident = identification
+        else:
+            ident = Identification.load(identification)
+        timings["identification_s"] = time.perf_counter() - t0
+
+        q_start, q_goal = draw_start_goal(world, world_cfg.seed, scene_cfg)
+        world.reset(qpos=q_goal)
+        goal_frame = world.capture()
+        T_goal = world.body_pose_cam()
+
+        t0 = time.perf_counter()
+        servo = Servo(ident, servo_cfg)
+        q_star = servo.goal_config(goal_frame)
+        world.reset(qpos=q_start)
+
+        def truth():
+            return pose_error(world, T_goal, points_body)
+
+        def on_step(k, frame, rec):
+            if logger is not None:
+                logger.frame("servo_step", k, frame, q=rec["q"], q_goal=q_star)
+
+        result = servo.run(
+            world, world, q_star, truth=truth, on_step=on_step,
+            progress=(lambda k, n: progress("servo", k, n)) if progress else None,
+        )  # fmt: skip
+        final = dict(zip(("translation_m", "rotation_deg"), truth(), strict=True))
+        timings["servo_s"] = time.perf_counter() - t0
+
+        gt = gt_final = None
+        if gt_baseline:
+            t0 = time.perf_counter()
+            world.reset(qpos=q_start)
+            space = ident.space
+
+            def true_config():
+                T = world.body_pose_cam()
+                D = world.relative_pose(T, T_ref)
+                return np.asarray(
+                    space.to_config(jnp.asarray(D.R, jnp.float32), jnp.asarray(D.t, jnp.float32))
+                )
+
+            T_goal_rel = world.relative_pose(T_goal, T_ref)
+            q_goal_true = np.asarray(
+                space.to_config(
+                    jnp.asarray(T_goal_rel.R, jnp.float32), jnp.asarray(T_goal_rel.t, jnp.float32)
+                )
+            )
+            gt = run_gt_servo(
+                ident, world, true_config, q_goal_true, servo_cfg.controller, truth=truth
+            )
+            gt_final = dict(zip(("translation_m", "rotation_deg"), truth(), strict=True))
+            timings["gt_servo_s"] = time.perf_counter() - t0
+    return TShapeRun(ident, result, gt, q_start, q_goal, final, gt_final, timings)

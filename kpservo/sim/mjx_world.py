@@ -1,0 +1,303 @@
+"""The T-shape world on device: MJX, ``reset(key) -> State`` / ``step(state, u) -> State``.
+
+The same MJCF as ``TShapeWorld`` (``tshape.build_model``). Worlds in a batch differ in the
+plane's orientation relative to the camera, which, with gravity off, is a property of the
+camera alone: each world's key draws T_cam_W (tilt, azimuth, yaw as in ``TShapeConfig``), its
+initial joint positions, and carries its own key on. Impure setup (MJCF, ``put_model``, the
+view check over every orientation the key may draw) happens once, in the constructor.
+
+Single-instance ``reset``/``step``; ``reset_batch``/``step_batch`` are their jitted vmaps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from kpservo._struct import pytree_dataclass
+from kpservo.geometry.se3 import Pose
+from kpservo.sim import tshape
+
+METRIC_KEYS = ("in_view", "min_margin_px")
+
+
+@pytree_dataclass
+class MJXState:
+    """One world's state (a batch of them under vmap).
+
+    Attributes:
+        data: mjx.Data (qpos (3,) m, m, rad; xpos/xmat refreshed after every step).
+        T_cam_W: this world's camera extrinsics (maps plane-frame points to the camera).
+        key: PRNG key carried for later draws.
+        step: () int32 control steps taken.
+        metrics: {"in_view": () bool, all top-face corners inside the image;
+                  "min_margin_px": () float32, smallest distance of a corner to the border}.
+    """
+
+    data: mjx.Data
+    T_cam_W: Pose
+    key: jax.Array
+    step: jnp.ndarray
+    metrics: dict
+
+
+# --------------------------------------------------------------------------------------------
+# Pure JAX kinematics (single instance)
+# --------------------------------------------------------------------------------------------
+
+
+def _rot_z(theta: jnp.ndarray) -> jnp.ndarray:
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    z, o = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def _axis_angle(k: jnp.ndarray, angle: jnp.ndarray) -> jnp.ndarray:
+    # Rodrigues' formula; k must be a unit vector.
+    K = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * K + (1 - jnp.cos(angle)) * (K @ K)
+
+
+def camera_pose_in_plane_jax(
+    tilt: jnp.ndarray, azimuth: jnp.ndarray, yaw: jnp.ndarray, distance: float
+) -> Pose:
+    """T_W_cam, as ``tshape.camera_pose_in_plane`` (radians, metres)."""
+    R0 = jnp.diag(jnp.array([1.0, -1.0, -1.0]))
+    axis = jnp.stack([-jnp.sin(azimuth), jnp.cos(azimuth), jnp.zeros_like(azimuth)])
+    R_tilt = _axis_angle(axis, tilt)
+    return Pose(R_tilt @ _rot_z(yaw) @ R0, R_tilt @ jnp.array([0.0, 0.0, distance]))
+
+
+def body_pose_plane_jax(q: jnp.ndarray, hinge_xy: jnp.ndarray) -> Pose:
+    """T_W_B at q = (q1 m, q2 m, q3 rad): Rz(q3)(p - a) + a + (q1, q2, 0). q: (3,)."""
+    assert q.shape == (3,), q.shape
+    a = jnp.concatenate([hinge_xy, jnp.zeros(1, q.dtype)])
+    R = _rot_z(q[2])
+    return Pose(R, a - R @ a + jnp.concatenate([q[:2], jnp.zeros(1, q.dtype)]))
+
+
+def _inverse(p: Pose) -> Pose:
+    return Pose(p.R.T, -(p.R.T @ p.t))
+
+
+# --------------------------------------------------------------------------------------------
+# World
+# --------------------------------------------------------------------------------------------
+
+
+class MJXWorld:
+    """A batchable MJX T-shape world.
+
+    Args:
+        config: the world's parameters; plane angles left None in it are drawn per world by
+            ``reset``'s key (tilt uniform in [0, max_tilt_deg]), fixed ones are shared.
+        init_fraction: reset draws q uniformly within this fraction of the joint ranges
+            (0: start at q = 0).
+
+    Raises ValueError if some orientation the key may draw takes the body out of view.
+    """
+
+    def __init__(self, config: tshape.TShapeConfig | None = None, init_fraction: float = 0.0):
+        self.config = config = config if config is not None else tshape.TShapeConfig()
+        if not 0 <= init_fraction <= 1:
+            raise ValueError(f"init_fraction must lie in [0, 1], got {init_fraction}")
+        self.init_fraction = float(init_fraction)
+        self._check_all_orientations()
+        tilt, az, yaw = config.plane_angles_rad()
+        self.mj_model = tshape.build_model(
+            config, tshape.camera_pose_in_plane(tilt, az, yaw, config.camera_distance_m)
+        )
+        self.model = mjx.put_model(self.mj_model)
+        self.body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "tshape")
+        self.joint_range = np.asarray(self.mj_model.jnt_range, np.float32).copy()
+        self._hinge_xy = np.asarray(config.hinge_xy_m, np.float32)
+        self._corners = tshape.top_face_corners(config).astype(np.float32)
+        intr = config.intrinsics()
+        self._intr = np.array([intr.fx, intr.fy, intr.cx, intr.cy], np.float32)
+        self._size = (intr.width, intr.height)
+        self.reset_batch = jax.jit(jax.vmap(self.reset))
+        self.step_batch = jax.jit(jax.vmap(self.step))
+
+    def _check_all_orientations(self) -> None:
+        """Every orientation ``reset`` may draw keeps the body in view (conservative).
+
+        The reachable body lies within the disc of radius slide_range * sqrt(2) + max |p - a|
+        around the plane centre (at both faces), which is symmetric under azimuth. Yaw is a
+        rotation of the image about the principal point (R_W_cam = R_tilt R0 Rz(-yaw)), so when
+        yaw is drawn, the disc's image must fit the image's inscribed circle; otherwise its
+        image must fit the rectangle, for every azimuth that may be drawn. Tilt is sampled
+        every 0.5 deg, azimuth every 2 deg (the view margin covers the gaps).
+        """
+        cfg = self.config
+        intr = cfg.intrinsics()
+        xy = tshape.t_outline(cfg) - np.asarray(cfg.hinge_xy_m)
+        radius = cfg.slide_range_m * math.sqrt(2) + float(np.max(np.linalg.norm(xy, axis=1)))
+        ang = np.linspace(0, 2 * np.pi, 180, endpoint=False)  # 2 deg: chord sag < 0.1 mm
+        ring = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros_like(ang)], 1)
+        a = np.array([*cfg.hinge_xy_m, 0.0])
+        disc = np.concatenate([ring + a, ring + a + [0, 0, cfg.thickness_m]])
+        n_t = int(math.ceil(cfg.max_tilt_deg / 0.5)) + 1
+        tilts = [cfg.tilt_deg] if cfg.tilt_deg is not None else np.linspace(0, cfg.max_tilt_deg, n_t)
+        m = cfg.view_margin_px
+        if cfg.yaw_deg is None:
+            limit = min(intr.cx, intr.cy) - m
+            for t in tilts:
+                T = tshape.camera_pose_in_plane(math.radians(t), 0.0, 0.0, cfg.camera_distance_m)
+                R, c = np.asarray(T.R), np.asarray(T.t)
+                pc = (disc - c) @ R
+                rho = np.hypot(*(tshape.project_np(pc, intr) - [intr.cx, intr.cy]).T)
+                if np.any(pc[:, 2] <= cfg.near_m) or rho.max() > limit:
+                    raise ValueError(
+                        f"plane orientation with tilt {t:.2f} deg, which reset() may draw with any "
+                        f"yaw, takes the body out of view: its reach (radius {radius:.3f} m) "
+                        f"images up to {rho.max():.1f} px from the image centre, beyond the "
+                        f"{limit:.1f} px that every yaw allows; reduce the ranges or the tilt"
+                    )
+        else:
+            azs = [cfg.azimuth_deg] if cfg.azimuth_deg is not None else np.arange(0, 360, 2.0)
+            lo = np.array([m, m])
+            hi = np.array([intr.width - 1 - m, intr.height - 1 - m])
+            for t in tilts:
+                poses = [
+                    tshape.camera_pose_in_plane(
+                        math.radians(t), math.radians(az), math.radians(cfg.yaw_deg),
+                        cfg.camera_distance_m,
+                    )
+                    for az in azs
+                ]
+                R = np.stack([np.asarray(p.R) for p in poses])  # (A, 3, 3) R_W_cam
+                c = np.stack([np.asarray(p.t) for p in poses])  # (A, 3)
+                pc = (disc[None] - c[:, None]) @ R  # (A, N, 3): R^T (p - c) per row
+                uv = np.stack(
+                    [intr.fx * pc[..., 0] / pc[..., 2] + intr.cx,
+                     intr.fy * pc[..., 1] / pc[..., 2] + intr.cy], -1,
+                )  # fmt: skip
+                bad = np.any((uv < lo) | (uv > hi), axis=(1, 2)) | np.any(pc[..., 2] <= cfg.near_m, 1)
+                if np.any(bad):
+                    az = azs[int(np.argmax(bad))]
+                    raise ValueError(
+                        f"plane orientation (tilt {t:.2f} deg, azimuth {az:.0f} deg), which "
+                        f"reset() may draw, takes the body out of view: its reach (radius "
+                        f"{radius:.3f} m) leaves the image with a {m} px margin; reduce the "
+                        "ranges or the tilt"
+                    )
+        # The background must fill the view at the largest tilt (worst case over az and yaw).
+        t_max = max(tilts)
+        for az in (0.0, 45.0, 90.0):
+            for yaw in (0.0, 45.0, 90.0, 135.0):
+                T = tshape.camera_pose_in_plane(
+                    math.radians(t_max), math.radians(az), math.radians(yaw), cfg.camera_distance_m
+                )
+                why = tshape.view_violation(cfg, tshape._inverse(T), disc[:1])
+                if why is not None and ("background" in why or "horizon" in why):
+                    raise ValueError(f"plane orientation (tilt {t_max:.1f} deg): {why}")
+
+    # ---- single instance -------------------------------------------------------------------
+
+    def sample_T_cam_W(self, key: jax.Array) -> Pose:
+        """Draw this world's camera extrinsics (T_cam_W) from ``key``."""
+        cfg = self.config
+        k1, k2, k3 = jax.random.split(key, 3)
+        tilt = (
+            jnp.deg2rad(cfg.tilt_deg)
+            if cfg.tilt_deg is not None
+            else jax.random.uniform(k1, maxval=math.radians(cfg.max_tilt_deg))
+        )
+        az = (
+            jnp.deg2rad(cfg.azimuth_deg)
+            if cfg.azimuth_deg is not None
+            else jax.random.uniform(k2, maxval=2 * math.pi)
+        )
+        yaw = (
+            jnp.deg2rad(cfg.yaw_deg)
+            if cfg.yaw_deg is not None
+            else jax.random.uniform(k3, maxval=2 * math.pi)
+        )
+        return _inverse(camera_pose_in_plane_jax(tilt, az, yaw, cfg.camera_distance_m))
+
+    def reset(
+        self, key: jax.Array, qpos: jnp.ndarray | None = None, T_cam_W: Pose | None = None
+    ) -> MJXState:
+        """A fresh world from ``key``: camera extrinsics and q drawn (unless given)."""
+        k_cam, k_q, k_next = jax.random.split(key, 3)
+        if T_cam_W is None:
+            T_cam_W = self.sample_T_cam_W(k_cam)
+        else:
+            T_cam_W = Pose(jnp.asarray(T_cam_W.R, jnp.float32), jnp.asarray(T_cam_W.t, jnp.float32))
+        if qpos is None:
+            lo = jnp.asarray(self.joint_range[:, 0]) * self.init_fraction
+            hi = jnp.asarray(self.joint_range[:, 1]) * self.init_fraction
+            qpos = jax.random.uniform(k_q, (3,), minval=lo, maxval=hi)
+        qpos = jnp.asarray(qpos, jnp.float32)
+        assert qpos.shape == (3,), qpos.shape
+        data = mjx.make_data(self.model).replace(qpos=qpos)
+        data = mjx.forward(self.model, data)
+        state = MJXState(
+            data=data,
+            T_cam_W=T_cam_W,
+            key=k_next,
+            step=jnp.zeros((), jnp.int32),
+            metrics={},
+        )
+        return _with_metrics(self, state)
+
+    def step(self, state: MJXState, u: jnp.ndarray) -> MJXState:
+        """Hold joint velocity u = (v1 m/s, v2 m/s, w rad/s), (3,), for one control interval
+        (``config.substeps`` physics steps in ``lax.scan``)."""
+        assert u.shape == (3,), u.shape
+        u = u.astype(state.data.qpos.dtype)
+        data = state.data.replace(ctrl=u)
+        if self.config.velocity_mode == "kinematic":
+            data = data.replace(qvel=u)
+
+        def substep(d, _):
+            return mjx.step(self.model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
+        data = mjx.kinematics(self.model, data)  # xpos/xmat of the new qpos
+        state = MJXState(
+            data=data, T_cam_W=state.T_cam_W, key=state.key, step=state.step + 1, metrics={}
+        )
+        return _with_metrics(self, state)
+
+    def body_pose_cam(self, state: MJXState) -> Pose:
+        """T_cam_B from the MJX body pose (xpos, xmat of the T): p_cam = R p_B + t."""
+        return body_pose_cam(state, self.body_id)
+
+    def pose_from_q(self, T_cam_W: Pose, q: jnp.ndarray) -> Pose:
+        """T_cam_B at joint positions q (3,), by forward kinematics without MJX."""
+        T_W_B = body_pose_plane_jax(q, jnp.asarray(self._hinge_xy))
+        return Pose(T_cam_W.R @ T_W_B.R, T_cam_W.R @ T_W_B.t + T_cam_W.t)
+
+    @property
+    def intrinsics_array(self) -> np.ndarray:
+        """(4,) float32 [fx, fy, cx, cy] of every world's camera."""
+        return self._intr.copy()
+
+
+def body_pose_cam(state: MJXState, body_id: int) -> Pose:
+    """T_cam_B of one world from ``data.xpos``/``data.xmat`` (single instance; vmap it)."""
+    R_wb = state.data.xmat[body_id].reshape(3, 3)
+    t_wb = state.data.xpos[body_id]
+    return Pose(state.T_cam_W.R @ R_wb, state.T_cam_W.R @ t_wb + state.T_cam_W.t)
+
+
+def _with_metrics(world: MJXWorld, state: MJXState) -> MJXState:
+    T = body_pose_cam(state, world.body_id)
+    pc = jnp.asarray(world._corners) @ T.R.T + T.t
+    fx, fy, cx, cy = (world._intr[i] for i in range(4))
+    z = jnp.maximum(pc[:, 2], 1e-6)
+    u = fx * pc[:, 0] / z + cx
+    v = fy * pc[:, 1] / z + cy
+    w, h = world._size
+    margin = jnp.min(jnp.stack([u, v, (w - 1) - u, (h - 1) - v]))
+    metrics = {
+        "in_view": jnp.logical_and(margin >= 0, jnp.all(pc[:, 2] > 0)),
+        "min_margin_px": margin.astype(jnp.float32),
+    }
+    return MJXState(state.data, state.T_cam_W, state.key, state.step, metrics)

@@ -1,0 +1,90 @@
+"""MJX batch world: agrees with MuJoCo on the CPU, batches over planes, fixed tree shape."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kpservo.sim import tshape
+from kpservo.sim.explore import ExploreConfig, explore, explore_jax
+from kpservo.sim.mjx_world import METRIC_KEYS, MJXWorld
+
+
+@pytest.fixture(scope="module")
+def world() -> MJXWorld:
+    return MJXWorld(tshape.TShapeConfig(seed=3))
+
+
+def test_mjx_and_cpu_trajectories_agree(world):
+    cpu = tshape.TShapeWorld(world.config)
+    q0 = np.array([0.02, -0.03, 0.4])
+    cpu.reset(qpos=q0)
+    state = world.reset(jax.random.key(0), qpos=jnp.asarray(q0), T_cam_W=cpu.T_cam_W)
+    u = explore(11, cpu.joint_range, q0=q0, cfg=ExploreConfig(steps=40))
+    step = jax.jit(world.step)
+    for k in range(len(u)):
+        state = step(state, jnp.asarray(u[k], jnp.float32))
+        cpu.apply(u[k])
+        if k % 10 == 9:
+            np.testing.assert_allclose(np.asarray(state.data.qpos), cpu.qpos, atol=2e-5)
+            P, T = world.body_pose_cam(state), cpu.body_pose_cam()
+            np.testing.assert_allclose(np.asarray(P.R), T.R, atol=2e-5)
+            np.testing.assert_allclose(np.asarray(P.t), T.t, atol=2e-5)
+    # Forward kinematics from q agrees with MJX's xpos/xmat.
+    Pq = world.pose_from_q(state.T_cam_W, state.data.qpos)
+    np.testing.assert_allclose(np.asarray(Pq.t), np.asarray(world.body_pose_cam(state).t), atol=1e-5)
+    assert int(state.step) == len(u)
+
+
+def test_batch_rollout_worlds_differ_and_stay_in_view(world):
+    B, T = 6, 120
+    keys = jax.random.split(jax.random.key(1), B)
+
+    @jax.jit
+    def rollout(keys):
+        states = world.reset_batch(keys)
+        us = jax.vmap(lambda k: explore_jax(k, world.joint_range))(keys)  # (B, T, 3)
+
+        def body(s, u):
+            s = world.step_batch(s, u)
+            return s, (s.metrics["in_view"], s.data.qpos)
+
+        s, (in_view, q) = jax.lax.scan(body, states, jnp.swapaxes(us, 0, 1))
+        return states, s, in_view, q
+
+    s0, s, in_view, q = rollout(keys)
+    assert set(s0.metrics) == set(METRIC_KEYS) == set(s.metrics)
+    assert jax.tree.structure(s0) == jax.tree.structure(s)
+    assert q.shape == (T, B, 3) and bool(jnp.all(jnp.isfinite(q)))
+    assert bool(jnp.all(in_view)) and bool(jnp.all(s0.metrics["in_view"]))
+    assert np.all(np.asarray(s.step) == T)
+    # Worlds differ in plane orientation; every tilt within the configured bound.
+    n = np.asarray(s.T_cam_W.R)[:, :, 2]  # plane normal in each camera frame
+    tilt = np.degrees(np.arccos(np.clip(-n[:, 2], -1, 1)))
+    assert np.all(tilt <= world.config.max_tilt_deg + 1e-3)
+    assert np.ptp(tilt) > 1.0 and len(np.unique(np.round(n, 4), axis=0)) == B
+    # The camera looks at the plane centre from camera_distance_m.
+    t = np.asarray(s.T_cam_W.t)
+    np.testing.assert_allclose(t[:, :2], 0, atol=1e-5)
+    np.testing.assert_allclose(t[:, 2], world.config.camera_distance_m, atol=1e-5)
+
+
+def test_reset_with_key_reuse_checking(world):
+    with jax.debug_key_reuse(True):
+        s = world.reset(jax.random.key(5))
+        s = world.step(s, jnp.array([0.01, 0.0, 0.1]))
+    assert bool(s.metrics["in_view"])
+
+
+def test_batch_world_rejects_planes_out_of_view():
+    with pytest.raises(ValueError, match="out of view"):
+        MJXWorld(tshape.TShapeConfig(slide_range_m=0.2))
+    with pytest.raises(ValueError, match="out of view"):
+        MJXWorld(tshape.TShapeConfig(slide_range_m=0.2, yaw_deg=0.0))
+    with pytest.raises(ValueError, match="background"):
+        MJXWorld(tshape.TShapeConfig(max_tilt_deg=45.0, slide_range_m=0.05))
+    assert math.isclose(MJXWorld().config.max_tilt_deg, 30.0)
