@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -50,7 +51,6 @@ from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_m
 from kpservo.sim import observe, tshape
 from kpservo.sim.explore import ExploreConfig, explore_jax
 from kpservo.sim.mjx_world import MJXState, MJXWorld
-
 
 WORLD_AXIS = "worlds"
 
@@ -81,6 +81,9 @@ class EngineConfig:
     servo_range_fraction: float = 0.5
     tol_t_m: float = 5e-3  # convergence tolerance on the TRUE body translation error, metres
     tol_r_deg: float = 1.0  # convergence tolerance on the TRUE rotation error, degrees
+    # Per-actuator command limit (m/s, m/s, rad/s), far above what PD asks on this task; it
+    # only keeps a badly identified M from commanding absurd speeds.
+    u_max: tuple[float, float, float] = (1.0, 1.0, 10.0)
     hold_steps: int = 5  # PD: consecutive in-tolerance measurements before it stops
     derivative_alpha: float = 0.3  # PD derivative low-pass (see kpservo.control.pd)
     fit_robust: bool = True  # Huber IRLS for the input map (outlier poses from RANSAC slips)
@@ -220,6 +223,7 @@ class ServoProblem:
         controller: PDController built from M and the sweep gains.
         q_goal: (6,) measured goal configuration q* (m, rad; 0 where inactive).
         goal_ok: () bool, RANSAC succeeded at the goal image.
+        enabled: () bool, the identified M was usable, so the world is servoed (else u = 0).
         T_goal: true goal body pose in the camera frame.
         q_start_joint, q_goal_joint: (3,) true joint positions (m, m, rad).
         threshold: () RANSAC threshold, metres.
@@ -230,6 +234,7 @@ class ServoProblem:
     controller: PDController
     q_goal: jnp.ndarray
     goal_ok: jnp.ndarray
+    enabled: jnp.ndarray
     T_goal: Pose
     q_start_joint: jnp.ndarray
     q_goal_joint: jnp.ndarray
@@ -285,6 +290,7 @@ class ServoMetrics:
         ransac_inliers_mean: () mean RANSAC inlier count over the servo steps.
         ransac_failures: () int32, servo steps with RANSAC ok=False.
         goal_ok: () bool, RANSAC succeeded on the goal observation.
+        controlled: () bool, the world was servoed (its identified M was usable).
     """
 
     converged: jnp.ndarray
@@ -297,6 +303,7 @@ class ServoMetrics:
     ransac_inliers_mean: jnp.ndarray
     ransac_failures: jnp.ndarray
     goal_ok: jnp.ndarray
+    controlled: jnp.ndarray
 
 
 # ---------------------------------------------------------------------------------------------
@@ -394,10 +401,7 @@ class Engine:
         self.mesh = Mesh(np.array(self.devices), (WORLD_AXIS,))
         self.sharding = NamedSharding(self.mesh, P(WORLD_AXIS))
         self._slots = jnp.asarray(config.actuator_slots)
-        self._identify = self._distribute(jax.vmap(self._identify_one), (0, 1))
-        self._servo_init = self._distribute(jax.vmap(self._servo_init_one), (0, 1, 2))
-        self._servo_run = {}  # num_steps -> jitted advance+finish
-        self._advance = {}  # num_steps -> jitted, donated advance
+        self._jit: dict = {}  # entry point -> its jitted (and sharded) program
 
     # ---- setup helpers ---------------------------------------------------------------------
 
@@ -409,7 +413,7 @@ class Engine:
         """``make_params(**overrides)``: the paper's gains, the default tracker profile."""
         return make_params(**overrides)
 
-    def _distribute(self, fn, argnums, donate: tuple[int, ...] = ()):
+    def _distribute(self, fn, num_args: int, donate: tuple[int, ...] = ()):
         """jit(fn) with every argument and output sharded along the world axis."""
         n = self.num_devices
         if n == 1:
@@ -418,13 +422,13 @@ class Engine:
         mapped = jax.shard_map(
             fn,
             mesh=self.mesh,
-            in_specs=tuple(spec for _ in argnums),
+            in_specs=(spec,) * num_args,
             out_specs=spec,
             check_vma=False,
         )
         return jax.jit(
             mapped,
-            in_shardings=tuple(self.sharding for _ in argnums),
+            in_shardings=(self.sharding,) * num_args,
             out_shardings=self.sharding,
             donate_argnums=donate,
         )
@@ -535,6 +539,60 @@ class Engine:
             ransac_failures=jnp.sum(~ok_k).astype(jnp.int32),
         )
 
+    def _identify_oracle_one(self, key: jax.Array, params: SweepParams) -> IdentResult:
+        """The identification a perfect excitation and tracker would give, from ground truth.
+
+        Same world draws as ``_identify_one`` (same key → same camera, q0, keypoints, P0), but
+        the ConfigSpace is the true one (plane axes, hinge axis, hinge point as pivot) and M is
+        the true input map, which in this layout is the identity: q = (Δq1, Δq2, 0, Δq3, 0, 0)
+        and the actuators drive slots (0, 1, 3). Isolates the servo stage from identification
+        errors (the paper's Fig. 5 comparison), and gives the benchmark a cheap setup.
+        """
+        cfg = self.config
+        k_world, k_pts, _, k_obs0, _ = jax.random.split(key, 5)
+        state = self.world.reset(k_world)
+        pts = self.observer.sample_points(k_pts, cfg.num_keypoints)
+        T_cam_B0 = self.world.body_pose_cam(state)
+        P0, valid0, _ = self.observer(
+            k_obs0, params.profile, T_cam_B0, pts, self.observer.init(cfg.num_keypoints)
+        )
+        R_cw = state.T_cam_W.R
+        x, y, n = R_cw[:, 0], R_cw[:, 1], R_cw[:, 2]
+        hinge_B = jnp.concatenate([jnp.asarray(cfg.world.hinge_xy_m, jnp.float32), jnp.zeros(1)])
+        zeros3 = jnp.zeros(3, jnp.float32)
+        space = ConfigSpace(
+            axes_t=jnp.stack([x, y, n], axis=1),
+            axes_r=jnp.stack([n, x, y], axis=1),
+            mask_t=jnp.array([True, True, False]),
+            mask_r=jnp.array([True, False, False]),
+            singular_values_t=zeros3,
+            singular_values_r=zeros3,
+            rms_t=zeros3,
+            rms_r=zeros3,
+            pivot=T_cam_B0.apply(hinge_B),
+            mean_t=zeros3,
+            mean_r=zeros3,
+            origin_t=zeros3,
+            origin_r=zeros3,
+        )
+        return IdentResult(
+            T_cam_W=state.T_cam_W,
+            body_points=pts,
+            q0=state.data.qpos,
+            P0=P0,
+            valid0=valid0,
+            space=space,
+            M=jnp.eye(6, dtype=jnp.float32),
+            fit_ok=jnp.ones((), bool),
+            d_t=jnp.full((), 2, jnp.int32),
+            d_r=jnp.full((), 1, jnp.int32),
+            dims_correct=jnp.asarray(tuple(cfg.expected_dims) == (2, 1)),
+            plane_error_deg=jnp.zeros((), jnp.float32),
+            axis_error_deg=jnp.zeros((), jnp.float32),
+            ransac_inliers_mean=jnp.zeros((), jnp.float32),
+            ransac_failures=jnp.zeros((), jnp.int32),
+        )
+
     def _draw_joint(self, key: jax.Array) -> jnp.ndarray:
         f = self.config.servo_range_fraction
         return jax.random.uniform(
@@ -543,23 +601,25 @@ class Engine:
 
     def _servo_init_one(self, key: jax.Array, ident: IdentResult, params: SweepParams):
         cfg = self.config
-        k_start, k_goal, k_gw, k_sw, k_gobs, k_gr, k_loop = jax.random.split(key, 7)
+        k_start, k_goal, k_sw, k_gobs, k_gr, k_loop = jax.random.split(key, 6)
         q_goal_joint = self._draw_joint(k_goal)
         q_start_joint = self._draw_joint(k_start)
-        goal_state = self.world.reset(k_gw, qpos=q_goal_joint, T_cam_W=ident.T_cam_W)
-        T_goal = self.world.body_pose_cam(goal_state)
+        # The goal is only looked at, never simulated: the world's forward kinematics suffice.
+        T_goal = self.world.pose_from_q(ident.T_cam_W, q_goal_joint)
         obs0 = self.observer.init(cfg.num_keypoints)
         # q*: the goal image measured against I_0 through the same observation + RANSAC path.
-        P_g, valid_g, _ = self.observer(
-            k_gobs, params.profile, T_goal, ident.body_points, obs0
-        )
-        res_g = self._ransac(
-            k_gr, ident.P0, P_g, ident.valid0 & valid_g, params.ransac_threshold_m
-        )
+        P_g, valid_g, _ = self.observer(k_gobs, params.profile, T_goal, ident.body_points, obs0)
+        res_g = self._ransac(k_gr, ident.P0, P_g, ident.valid0 & valid_g, params.ransac_threshold_m)
         q_goal = ident.space.to_config(res_g.pose.R, res_g.pose.t)
+        # A failed input-map fit (wrong dims, poor excitation) leaves M singular: such a world
+        # is not servoed (u = 0), and its metrics say so, rather than feeding NaN to physics.
+        enabled = ident.fit_ok & jnp.all(jnp.isfinite(ident.M))
+        M = jnp.where(enabled, ident.M, jnp.eye(6, dtype=ident.M.dtype))
+        u_max = jnp.full(6, jnp.inf, jnp.float32).at[self._slots].set(jnp.asarray(cfg.u_max))
         controller = make_pd_controller(
-            ident.M,
+            M,
             cfg.dt_s,
+            u_max=u_max,
             mask=ident.space.mask,
             kp=params.kp,
             kd=params.kd,
@@ -575,6 +635,7 @@ class Engine:
             controller=controller,
             q_goal=q_goal,
             goal_ok=res_g.ok,
+            enabled=enabled,
             T_goal=T_goal,
             q_start_joint=q_start_joint,
             q_goal_joint=q_goal_joint,
@@ -602,15 +663,15 @@ class Engine:
         ident = problem.ident
         key, k_o, k_r = jax.random.split(c.key, 3)
         T_now = self.world.body_pose_cam(c.world)
-        P_k, valid_k, obs = self.observer(
-            k_o, problem.profile, T_now, ident.body_points, c.obs
-        )
+        P_k, valid_k, obs = self.observer(k_o, problem.profile, T_now, ident.body_points, c.obs)
         res = self._ransac(k_r, ident.P0, P_k, ident.valid0 & valid_k, problem.threshold)
         q = ident.space.to_config(res.pose.R, res.pose.t)
         # A failed estimate would read as the reference pose (identity): hold the last good one.
         q = jnp.where(res.ok | ~c.pd.started, q, c.pd.prev_q)
         u6, pd, info = pd_step(problem.controller, c.pd, q, problem.q_goal)
-        world = self.world.step(c.world, u6[self._slots])
+        u = u6[self._slots]
+        u = jnp.where(problem.enabled & jnp.all(jnp.isfinite(u)), u, 0.0)
+        world = self.world.step(c.world, u)
         e_t, e_r = _pose_error(self.world.body_pose_cam(world), problem.T_goal)
         within = (e_t <= cfg.tol_t_m) & (e_r <= math.radians(cfg.tol_r_deg))
         return ServoCarry(
@@ -652,59 +713,89 @@ class Engine:
             ransac_inliers_mean=c.inliers_sum / n.astype(jnp.float32),
             ransac_failures=c.failures,
             goal_ok=problem.goal_ok,
+            controlled=problem.enabled,
         )
 
     # ---- batched, jitted, sharded entry points ---------------------------------------------
+    # One jit per entry point, each compiled once per EngineConfig (and per step count for
+    # ``advance``); SweepParams are traced, so a sweep reuses the compiled code.
+
+    def _servo_full_one(self, key, ident, params, num_steps):
+        problem, carry = self._servo_init_one(key, ident, params)
+        return self._finish_one(problem, self._advance_one(problem, carry, num_steps))
+
+    def _run_one(self, key, params):
+        k_ident, k_servo = jax.random.split(key)
+        ident = self._identify_one(k_ident, params)
+        servo = self._servo_full_one(k_servo, ident, params, self.config.servo_steps)
+        return ident, servo
+
+    def _jitted(self, name, make):
+        if name not in self._jit:
+            self._jit[name] = make()
+        return self._jit[name]
 
     def identify(self, keys, params: SweepParams | None = None) -> IdentResult:
         """Identification rollouts of B worlds. keys: (B,) -> IdentResult with leading axis B."""
         keys, params = self._prepare(keys, params)
-        return self._identify(keys, params)
+        fn = self._jitted("identify", lambda: self._distribute(jax.vmap(self._identify_one), 2))
+        return fn(keys, params)
 
-    def servo_init(self, keys, ident: IdentResult, params: SweepParams | None = None):
-        """Draw start/goal, measure q*, build PD: -> (ServoProblem, ServoCarry), batched."""
+    def identify_oracle(self, keys, params: SweepParams | None = None) -> IdentResult:
+        """Ground-truth identification of the same worlds as ``identify(keys)`` (see
+        ``_identify_oracle_one``). keys: (B,) -> IdentResult (B,)."""
         keys, params = self._prepare(keys, params)
-        return self._servo_init(keys, ident, params)
-
-    def advance(self, problem: ServoProblem, carry: ServoCarry, num_steps: int) -> ServoCarry:
-        """``num_steps`` closed-loop steps of every world. ``carry`` is DONATED (its buffers
-        are reused for the result: do not use it afterwards)."""
-        num_steps = int(num_steps)
-        if num_steps not in self._advance:
-            fn = jax.vmap(lambda p, c: self._advance_one(p, c, num_steps))
-            self._advance[num_steps] = self._distribute(fn, (0, 1), donate=(1,))
-        return self._advance[num_steps](problem, carry)
-
-    def finish(self, problem: ServoProblem, carry: ServoCarry) -> ServoMetrics:
-        """Per-world ServoMetrics from a carry (batched)."""
-        if "finish" not in self._servo_run:
-            self._servo_run["finish"] = self._distribute(jax.vmap(self._finish_one), (0, 1))
-        return self._servo_run["finish"](problem, carry)
+        make = lambda: self._distribute(jax.vmap(self._identify_oracle_one), 2)
+        return self._jitted("identify_oracle", make)(keys, params)
 
     def servo(self, keys, ident: IdentResult, params: SweepParams | None = None) -> ServoMetrics:
-        """Servo rollouts (``servo_steps`` steps) of the identified worlds -> ServoMetrics."""
-        problem, carry = self.servo_init(keys, ident, params)
+        """Servo rollouts (``servo_steps`` steps) of identified worlds -> ServoMetrics (B,)."""
+        keys, params = self._prepare(keys, params)
         steps = self.config.servo_steps
-        if steps not in self._servo_run:
-            fn = jax.vmap(lambda p, c: self._finish_one(p, self._advance_one(p, c, steps)))
-            self._servo_run[steps] = self._distribute(fn, (0, 1), donate=(1,))
-        return self._servo_run[steps](problem, carry)
+
+        def make():
+            one = lambda k, i, p: self._servo_full_one(k, i, p, steps)
+            return self._distribute(jax.vmap(one), 3)
+
+        return self._jitted("servo", make)(keys, ident, params)
 
     def run(self, keys, params: SweepParams | None = None) -> dict[str, np.ndarray]:
-        """Identification then servo for B worlds -> {metric name: (B,) NumPy array}.
+        """Identification then servo for B worlds, one compiled program -> {metric: (B,)}.
 
         Each world's key is split in two (identification, servo). Units: metres, degrees.
         """
-        keys = _as_keys(keys)
-        k_ident, k_servo = _split_each(keys)
-        ident = self.identify(k_ident, params)
-        servo = self.servo(k_servo, ident, params)
+        keys, params = self._prepare(keys, params)
+        fn = self._jitted("run", lambda: self._distribute(jax.vmap(self._run_one), 2))
+        ident, servo = fn(keys, params)
         return metrics_dict(ident, servo)
 
+    # ---- benchmark path: init, donated fixed-length chunks, metrics -------------------------
 
-def _split_each(keys: jax.Array) -> tuple[jax.Array, jax.Array]:
-    pairs = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
-    return pairs[:, 0], pairs[:, 1]
+    def servo_init(self, keys, ident: IdentResult, params: SweepParams | None = None):
+        """Draw start/goal, measure q*, build PD -> (ServoProblem, ServoCarry), batched."""
+        keys, params = self._prepare(keys, params)
+        fn = self._jitted("servo_init", lambda: self._distribute(jax.vmap(self._servo_init_one), 3))
+        return fn(keys, ident, params)
+
+    def advance(self, problem: ServoProblem, carry: ServoCarry, num_steps: int) -> ServoCarry:
+        """``num_steps`` closed-loop steps of every world. ``carry`` is DONATED (its buffers
+        hold the result; do not use it afterwards)."""
+        num_steps = int(num_steps)
+
+        def make():
+            one = lambda p, c: self._advance_one(p, c, num_steps)
+            return self._distribute(jax.vmap(one), 2, donate=(1,))
+
+        fn = self._jitted(("advance", num_steps), make)
+        with warnings.catch_warnings():
+            # Zero-size MJX fields (no contacts, no equality rows) cannot be donated; harmless.
+            warnings.filterwarnings("ignore", "Some donated buffers were not usable")
+            return fn(problem, carry)
+
+    def finish(self, problem: ServoProblem, carry: ServoCarry) -> ServoMetrics:
+        """Per-world ServoMetrics from a carry (batched)."""
+        fn = self._jitted("finish", lambda: self._distribute(jax.vmap(self._finish_one), 2))
+        return fn(problem, carry)
 
 
 def metrics_dict(ident: IdentResult, servo: ServoMetrics) -> dict[str, np.ndarray]:
@@ -728,6 +819,7 @@ def metrics_dict(ident: IdentResult, servo: ServoMetrics) -> dict[str, np.ndarra
         "ransac_inliers_mean": servo.ransac_inliers_mean,
         "ransac_failures": servo.ransac_failures,
         "goal_ok": servo.goal_ok,
+        "controlled": servo.controlled,
     }
     return {k: np.asarray(v) for k, v in out.items()}
 

@@ -34,7 +34,13 @@ from kpservo._struct import pytree_dataclass
 from kpservo.geometry.se3 import Pose
 
 METHODS = ("horn_power", "horn", "svd")
-_HIGHEST = jax.lax.Precision.HIGHEST
+_HIGHEST = jax.lax.Precision.HIGHEST  # GPU float32 matmuls default to TF32 (~1e-3)
+
+
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=_HIGHEST)
+
+
 # Repeated squarings for "horn_power": exponent 2^20. Each squaring is one 4×4 product (64
 # multiply-adds), far cheaper than one eigh call. The error shrinks like r^(2^k): k = 10 broke
 # down (tens of degrees) on thin 3-point triangles (r ≈ 0.999); from k = 18 on the error
@@ -132,7 +138,7 @@ def _rotation_horn_power(S: jnp.ndarray) -> jnp.ndarray:
     j = jnp.argmax(jnp.diagonal(M))
     v = M[:, j]
     # One plain power step with the unnormalised shifted N polishes the rounding of the squares.
-    v = (N + c * jnp.eye(4, dtype=N.dtype)) @ v
+    v = jnp.sum((N + c * jnp.eye(4, dtype=N.dtype)) * v[None, :], axis=1)
     v = jnp.where(jnp.sum(v * v) > 0, v, jnp.array([1.0, 0.0, 0.0, 0.0], dtype=N.dtype))
     return quaternion_to_matrix(v)
 
@@ -146,10 +152,10 @@ def _rotation_svd(S: jnp.ndarray) -> jnp.ndarray:
     # Maximise tr(R Sᵀ... ) : with H = Sᵀ = Σ q̃ p̃ᵀ = U Σ Vᵀ, R = U diag(1, 1, det(U Vᵀ)) Vᵀ.
     H = S.T
     U, _, Vt = jnp.linalg.svd(H)
-    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    d = jnp.sign(jnp.linalg.det(_mm(U, Vt)))
     d = jnp.where(d == 0, 1.0, d)
     D = jnp.diag(jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d]))
-    return U @ D @ Vt
+    return _mm(_mm(U, D), Vt)
 
 
 def rotation_from_covariance(S: jnp.ndarray, method: str = "horn_power") -> jnp.ndarray:
@@ -261,8 +267,8 @@ def kabsch_umeyama(
         scale_ok = jnp.asarray(True)
         s = jnp.ones((), dtype)
 
-    t = q_bar - s * (R @ p_bar)
-    resid = Qc - s * (Pc @ R.T)
+    t = q_bar - s * _mm(R, p_bar)
+    resid = Qc - s * _mm(Pc, R.T)
     ms = jnp.einsum("n,na,na->", w_n, resid, resid, precision=_HIGHEST)
     rms = jnp.sqrt(jnp.maximum(ms, 0.0))
 

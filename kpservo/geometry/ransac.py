@@ -30,7 +30,15 @@ from kpservo._struct import pytree_dataclass
 from kpservo.geometry.kabsch import METHODS, kabsch_umeyama
 from kpservo.geometry.se3 import Pose
 
-_HIGHEST = jax.lax.Precision.HIGHEST
+_HIGHEST = jax.lax.Precision.HIGHEST  # GPU float32 matmuls default to TF32 (~1e-3)
+
+
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=_HIGHEST)
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
 
 
 @pytree_dataclass
@@ -83,7 +91,7 @@ def sample_triples(key: jax.Array, valid: jnp.ndarray, num_samples: int) -> jnp.
 
 
 def _safe_normalize(v: jnp.ndarray, fallback: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    n2 = jnp.dot(v, v)
+    n2 = _dot(v, v)
     good = n2 > 0
     return jnp.where(good, v / jnp.sqrt(jnp.where(good, n2, 1.0)), fallback), n2
 
@@ -109,10 +117,10 @@ def triangle_fit(
         normal = jnp.cross(e01, e02)
         e3, area2_sq = _safe_normalize(normal, ez)  # area2_sq = (2·area)²
         e1, _ = _safe_normalize(e01, ex)
-        e1 = e1 - jnp.dot(e1, e3) * e3  # exact orthogonality after the fallbacks
+        e1 = e1 - _dot(e1, e3) * e3  # exact orthogonality after the fallbacks
         e1, _ = _safe_normalize(e1, jnp.cross(e3, ex + ez))
         e2 = jnp.cross(e3, e1)
-        longest_sq = jnp.maximum(jnp.maximum(jnp.dot(e01, e01), jnp.dot(e02, e02)), e12 @ e12)
+        longest_sq = jnp.maximum(jnp.maximum(_dot(e01, e01), _dot(e02, e02)), _dot(e12, e12))
         # sqrt(area2_sq) / longest_sq ≥ min_sine, squared to avoid the root.
         good = (longest_sq > 0) & (area2_sq >= (min_sine * min_sine) * longest_sq * longest_sq)
         return jnp.stack([e1, e2, e3], axis=1), good
@@ -121,8 +129,8 @@ def triangle_fit(
     q_bar = jnp.mean(q, axis=0)
     F_p, good_p = frame(p)
     F_q, good_q = frame(q)
-    a = (p - p_bar) @ F_p[:, :2]  # (3, 2) in-plane coordinates
-    b = (q - q_bar) @ F_q[:, :2]
+    a = _mm(p - p_bar, F_p[:, :2])  # (3, 2) in-plane coordinates
+    b = _mm(q - q_bar, F_q[:, :2])
     c = jnp.sum(a * b)
     s = jnp.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
     norm_sq = c * c + s * s
@@ -132,9 +140,11 @@ def triangle_fit(
     s = jnp.where(has, s * inv, 0.0)
     zero = jnp.zeros_like(c)
     one = jnp.ones_like(c)
-    R2 = jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])])
-    R = F_q @ R2 @ F_p.T
-    t = q_bar - R @ p_bar
+    R2 = jnp.stack(
+        [jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])]
+    )
+    R = _mm(_mm(F_q, R2), F_p.T)
+    t = q_bar - _mm(R, p_bar)
     return R, t, good_p & good_q
 
 
@@ -154,11 +164,11 @@ def residual_features(Pc: jnp.ndarray, Qc: jnp.ndarray) -> tuple[jnp.ndarray, jn
 def residual_coefficients(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
     """Coefficients matching ``residual_features``: R (3, 3), t (3,) -> (16,), so that
     ‖R p + t − q‖² = base + features · coefficients."""
-    return jnp.concatenate([-2.0 * R.reshape(9), 2.0 * (R.T @ t), -2.0 * t, (t @ t)[None]])
+    return jnp.concatenate([-2.0 * R.reshape(9), 2.0 * _mm(R.T, t), -2.0 * t, _dot(t, t)[None]])
 
 
 def _squared_residuals(R, t, Pc, Qc):
-    d = Pc @ R.T + t - Qc
+    d = _mm(Pc, R.T) + t - Qc
     return jnp.sum(d * d, axis=1)
 
 
@@ -171,7 +181,7 @@ def ransac_kabsch(
     num_hypotheses: int,
     threshold: float | jnp.ndarray,
     lo_iterations: int = 2,
-    min_inliers: int = 6,
+    min_inliers: int | jnp.ndarray = 6,
     min_sample_sine: float = 0.1,
     method: str = "horn_power",
 ) -> RansacResult:
@@ -185,7 +195,8 @@ def ransac_kabsch(
         num_hypotheses: static; number of minimal samples H.
         threshold: inlier distance τ, metres (‖R p + t − q‖ < τ); may be traced.
         lo_iterations: static; local-optimisation refits before the final refit.
-        min_inliers: static; fewer final inliers than max(min_inliers, 3) gives ok=False.
+        min_inliers: fewer final inliers than max(min_inliers, 3) gives ok=False (may be
+            traced).
             The default 6 follows the paper (the fewest it trusts for an RBT under RANSAC).
         min_sample_sine: static; minimal samples with 2·area / longest edge² below this (in
             P or Q) are rejected as near-collinear (equilateral: 0.87).
@@ -224,9 +235,7 @@ def ransac_kabsch(
 
     # Minimal samples and their closed-form fits (in centred coordinates).
     idx = sample_triples(key, valid, num_hypotheses)  # (H, 3)
-    Rh, th, good = jax.vmap(triangle_fit, in_axes=(0, 0, None))(
-        Pc[idx], Qc[idx], min_sample_sine
-    )
+    Rh, th, good = jax.vmap(triangle_fit, in_axes=(0, 0, None))(Pc[idx], Qc[idx], min_sample_sine)
 
     # MSAC score of every hypothesis as one product.
     feats, base = residual_features(Pc, Qc)
@@ -257,12 +266,10 @@ def ransac_kabsch(
     r2_fin, _ = msac(R, t)
     inliers = valid & (r2_fin < tau_sq)
     num = jnp.sum(inliers).astype(jnp.int32)
-    rms = jnp.sqrt(
-        jnp.sum(jnp.where(inliers, r2_fin, 0.0)) / jnp.maximum(num, 1).astype(dtype)
-    )
-    ok = (n_valid >= 3) & any_good & fit_ok & (num >= max(int(min_inliers), 3))
+    rms = jnp.sqrt(jnp.sum(jnp.where(inliers, r2_fin, 0.0)) / jnp.maximum(num, 1).astype(dtype))
+    ok = (n_valid >= 3) & any_good & fit_ok & (num >= jnp.maximum(min_inliers, 3))
     # Back to the original coordinates: q = R (p̃ + p̄) + t̃ + q̄.
-    t_world = t + q_bar - R @ p_bar
+    t_world = t + q_bar - _mm(R, p_bar)
     pose = Pose(
         jnp.where(ok, R, jnp.eye(3, dtype=dtype)), jnp.where(ok, t_world, jnp.zeros(3, dtype))
     )

@@ -7,10 +7,19 @@ the paper, ``[ω; ν]``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass
 from kpservo.geometry import so3
+
+# Every product here is spelled with precision=HIGHEST: on GPUs JAX runs float32 matmuls (and
+# batched dots under vmap) in TF32 by default, ~1e-3 relative error, i.e. ~1 mm at 1 m.
+_HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=_HIGHEST)
 
 
 @pytree_dataclass
@@ -50,17 +59,17 @@ class Pose:
 
     def compose(self, other: Pose) -> Pose:
         """``self ∘ other``: apply ``other`` first, then ``self``."""
-        return Pose(self.R @ other.R, self.R @ other.t + self.t)
+        return Pose(_mm(self.R, other.R), _mm(self.R, other.t) + self.t)
 
     def __matmul__(self, other: Pose) -> Pose:
         return self.compose(other)
 
     def inverse(self) -> Pose:
-        return Pose(self.R.T, -(self.R.T @ self.t))
+        return Pose(self.R.T, -_mm(self.R.T, self.t))
 
     def apply(self, points: jnp.ndarray) -> jnp.ndarray:
         """points: (..., 3) metres -> (..., 3): R p + t for each point."""
-        return points @ self.R.T + self.t
+        return _mm(points, self.R.T) + self.t
 
     def relative_to(self, reference: Pose) -> Pose:
         """The pose ``D`` with ``self = D ∘ reference`` (maps reference's image to self's)."""
@@ -73,7 +82,7 @@ class Pose:
         """
         zero = jnp.zeros((3, 3), dtype=self.R.dtype)
         top = jnp.concatenate([self.R, zero], axis=1)
-        bottom = jnp.concatenate([so3.hat(self.t) @ self.R, self.R], axis=1)
+        bottom = jnp.concatenate([_mm(so3.hat(self.t), self.R), self.R], axis=1)
         return jnp.concatenate([top, bottom], axis=0)
 
     def log(self) -> jnp.ndarray:

@@ -13,6 +13,7 @@ comparison the tests make against both.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 # Below this θ², exp/log use Taylor series: float32 has ~7 digits, so sin θ/θ etc. lose all
@@ -21,6 +22,18 @@ _SMALL_THETA_SQ = 1e-6
 # For cos θ below this, log takes the axis from the symmetric part of R (well conditioned,
 # 1 − cos θ ≥ 1.5) instead of the skew part (whose conditioning goes like 1/sin θ → ∞ at π).
 _NEAR_PI_COS = -0.5
+
+# Every product here is spelled with precision=HIGHEST: on GPUs JAX runs float32 matmuls (and
+# batched dots under vmap) in TF32 by default, ~1e-3 relative error, i.e. ~1 mm at 1 m.
+_HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=_HIGHEST)
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
 
 
 def hat(omega: jnp.ndarray) -> jnp.ndarray:
@@ -56,7 +69,7 @@ def exp(omega: jnp.ndarray) -> jnp.ndarray:
     (Lynch & Park, Modern Robotics, eq. 3.51.)
     """
     assert omega.shape == (3,), omega.shape
-    theta_sq = jnp.dot(omega, omega)
+    theta_sq = _dot(omega, omega)
     small = theta_sq < _SMALL_THETA_SQ
     # Shim: sqrt'(0) is inf, so feed the unused branch a safe θ² = 1.
     theta_sq_safe = jnp.where(small, jnp.ones_like(theta_sq), theta_sq)
@@ -64,7 +77,7 @@ def exp(omega: jnp.ndarray) -> jnp.ndarray:
     a = jnp.where(small, 1.0 - theta_sq / 6.0, jnp.sin(theta) / theta)
     b = jnp.where(small, 0.5 - theta_sq / 24.0, (1.0 - jnp.cos(theta)) / theta_sq_safe)
     K = hat(omega)
-    return jnp.eye(3, dtype=omega.dtype) + a * K + b * (K @ K)
+    return jnp.eye(3, dtype=omega.dtype) + a * K + b * _mm(K, K)
 
 
 def log(R: jnp.ndarray) -> jnp.ndarray:
@@ -77,7 +90,7 @@ def log(R: jnp.ndarray) -> jnp.ndarray:
     assert R.shape == (3, 3), R.shape
     skew = vee(R)  # = sin θ · ω
     cos = jnp.clip(0.5 * (jnp.trace(R) - 1.0), -1.0, 1.0)
-    sin_sq = jnp.dot(skew, skew)
+    sin_sq = _dot(skew, skew)
     small = (sin_sq < _SMALL_THETA_SQ) & (cos > 0.0)
     near_pi = cos < _NEAR_PI_COS
 
@@ -95,7 +108,7 @@ def log(R: jnp.ndarray) -> jnp.ndarray:
     col = outer[:, j]
     diag_safe = jnp.where(near_pi, jnp.maximum(outer[j, j], 1e-12), jnp.ones_like(cos))
     axis = col / jnp.sqrt(diag_safe)
-    sign = jnp.where(jnp.dot(axis, skew) < 0.0, -1.0, 1.0)
+    sign = jnp.where(_dot(axis, skew) < 0.0, -1.0, 1.0)
     # θ from the symmetric branch: π − asin(sin θ) is better conditioned than acos near −1.
     theta_pi = jnp.pi - jnp.arcsin(jnp.minimum(jnp.sqrt(jnp.where(near_pi, sin_sq, 0.25)), 1.0))
     pi_branch = sign * theta_pi * axis
@@ -109,11 +122,11 @@ def angle(R: jnp.ndarray) -> jnp.ndarray:
     The gradient at the identity is taken as 0 (the norm is not differentiable there).
     """
     r = log(R)
-    n2 = jnp.dot(r, r)
+    n2 = _dot(r, r)
     positive = n2 > 0.0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, n2, 1.0)), 0.0)
 
 
 def geodesic_distance(R_a: jnp.ndarray, R_b: jnp.ndarray) -> jnp.ndarray:
     """Angle of R_aᵀ R_b in radians. R_a, R_b: (3, 3) -> ()."""
-    return angle(R_a.T @ R_b)
+    return angle(_mm(R_a.T, R_b))

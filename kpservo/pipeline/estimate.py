@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpservo.geometry import Pose, ransac_kabsch
+from kpservo.geometry.refine import RayNoise, refine_pose_ray_aware
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,17 +98,12 @@ def _estimate(key, P0, P, valid, uv0, uv, intr, cfg: PoseEstimatorConfig):
     )
     pose = res.pose
     if cfg.refine == "ray":
-        from kpservo.geometry.refine import refine_pose_ray_aware
-
-        pose = refine_pose_ray_aware(
-            pose,
-            P0,
-            P,
-            res.inliers,
-            depth_sigma_rel=cfg.depth_sigma_rel,
-            pixel_sigma_px=cfg.pixel_sigma_px,
-            intrinsics=intr,
+        noise = RayNoise(
+            depth_rel=cfg.depth_sigma_rel,
+            pixel_sigma=cfg.pixel_sigma_px,
+            focal_px=0.5 * (intr[0] + intr[1]),
         )
+        pose = refine_pose_ray_aware(P0, P, res.inliers & valid, pose, noise)
     ok = res.ok & (res.num_inliers >= cfg.min_inliers)
     return pose, res.inliers, res.num_inliers, res.rms, ok
 

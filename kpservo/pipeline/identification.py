@@ -21,7 +21,12 @@ from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_r
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.vision.camera import Intrinsics, RGBDFrame, frame_points
-from kpservo.vision.motion import discover_moving_keypoints, motion_union
+from kpservo.vision.motion import (
+    background_median,
+    discover_moving_keypoints,
+    motion_masks,
+    motion_union,
+)
 from kpservo.vision.trackers import make_tracker
 
 FORMAT = "kpservo.identification"
@@ -53,7 +58,15 @@ class IdentificationConfig:
     Attributes:
         tracker: temporal tracker name ("lk", "cotracker3").
         max_seeds: keypoints seeded over the whole first image.
+        body_seed_spacing_px: after the moving region is found, a grid of seeds with this
+            spacing is laid inside the body's silhouette in I_0 (far denser than corner
+            detection gives: the anchored LK tracks any textured patch); they must pass the same
+            displacement test. 0 disables the second pass.
+        min_visible_fraction: keep keypoints tracked in at least this fraction of the frames.
         min_displacement_px: a seed is on the body if it moves at least this far (paper: 10 px).
+        edge_margin_px: drop keypoints closer than this to the body's silhouette in I_0. Corners
+            on the outline are not body-fixed (their LK windows straddle the background and
+            slide along the edge) and their depth mixes body and background.
         depth: depth sampling at keypoints.
         estimator: RANSAC-KU settings.
         ratio_threshold: σ_d/σ_{d+1} rank threshold (paper: 10).
@@ -62,9 +75,12 @@ class IdentificationConfig:
         seed: base of the RANSAC keys.
     """
 
-    tracker: str = "lk"
+    tracker: str = "lk_anchored"
     max_seeds: int = 1000
+    body_seed_spacing_px: int = 3
+    min_visible_fraction: float = 0.5
     min_displacement_px: float = 10.0
+    edge_margin_px: int = 6
     depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
     estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
     ratio_threshold: float = 10.0
@@ -272,14 +288,40 @@ def identify_from_frames(
     images = [f.rgb for f in frames]
 
     t0 = time.perf_counter()
+    tracker = make_tracker(cfg.tracker)
     moving = discover_moving_keypoints(
         images,
-        tracker=make_tracker(cfg.tracker),
+        tracker=tracker,
         max_seeds=cfg.max_seeds,
         min_displacement_px=cfg.min_displacement_px,
-        min_visible_fraction=0.0,
+        min_visible_fraction=cfg.min_visible_fraction,
     )
+    if cfg.body_seed_spacing_px > 0 and moving.uv0.shape[0] >= 3:
+        # Second pass: dense seeds inside the silhouette of the region that moved.
+        interior = silhouette_interior(images, cfg.edge_margin_px)
+        seeds = grid_seeds(images[0], interior, cfg.body_seed_spacing_px)
+        if seeds.shape[0] >= 3:
+            tr = make_tracker(cfg.tracker).track(images, seeds)
+            disp = np.where(tr.visible, np.linalg.norm(tr.uv - tr.uv[:1], axis=2), 0.0).max(0)
+            keep = (disp >= cfg.min_displacement_px) & (
+                tr.visible.mean(0) >= cfg.min_visible_fraction
+            )
+            if keep.sum() > moving.uv0.shape[0]:
+                moving = dataclasses.replace(
+                    moving, uv0=seeds[keep], tracks=tr.uv[:, keep], visible=tr.visible[:, keep],
+                    displacement_px=disp[keep].astype(np.float32),
+                )  # fmt: skip
     timings["track_s"] = time.perf_counter() - t0
+    if cfg.edge_margin_px > 0 and moving.uv0.shape[0]:
+        interior = silhouette_interior(images, cfg.edge_margin_px)
+        h, w = interior.shape
+        j = np.clip(np.rint(moving.uv0[:, 0]).astype(int), 0, w - 1)
+        i = np.clip(np.rint(moving.uv0[:, 1]).astype(int), 0, h - 1)
+        keep = interior[i, j]
+        moving = dataclasses.replace(
+            moving, uv0=moving.uv0[keep], tracks=moving.tracks[:, keep],
+            visible=moving.visible[:, keep], displacement_px=moving.displacement_px[keep],
+        )  # fmt: skip
     n = moving.uv0.shape[0]
     if n < 3:
         raise ValueError(
@@ -351,6 +393,34 @@ def identify_from_frames(
         q=q,
         timings=timings,
     )
+
+
+def grid_seeds(
+    image: np.ndarray, mask: np.ndarray, spacing_px: int, min_eig_rel: float = 1e-3
+) -> np.ndarray:
+    """(N, 2) float32 grid points inside ``mask`` whose 7×7 structure tensor has a minimum
+    eigenvalue above ``min_eig_rel`` × the image's largest (Shi–Tomasi's trackability test)."""
+    import cv2
+
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    eig = cv2.cornerMinEigenVal(gray, 7)
+    ys, xs = np.mgrid[0 : gray.shape[0] : spacing_px, 0 : gray.shape[1] : spacing_px]
+    keep = mask[ys, xs] & (eig[ys, xs] > min_eig_rel * float(eig.max()))
+    return np.stack([xs[keep], ys[keep]], axis=1).astype(np.float32)
+
+
+def silhouette_interior(images: Sequence[np.ndarray], margin_px: int) -> np.ndarray:
+    """(H, W) bool: the body's silhouette in the first image (motion mask against the temporal
+    median background, holes filled), eroded by ``margin_px``."""
+    import cv2
+
+    arr = np.asarray(images)
+    m0 = motion_masks(arr[:1], background=background_median(arr))[0].astype(np.uint8)
+    contours, _ = cv2.findContours(m0, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    filled = np.zeros_like(m0)
+    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    return cv2.erode(filled, k).astype(bool)
 
 
 def _body_mask(frame: RGBDFrame, uv: np.ndarray, dilate_px: int = 12) -> np.ndarray:

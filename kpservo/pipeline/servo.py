@@ -83,7 +83,7 @@ class ServoConfig:
     """
 
     matcher: str = "sift"
-    tracker: str = "lk"
+    tracker: str = "lk_anchored"
     depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
     estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)

@@ -40,7 +40,9 @@ class ExploreConfig:
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.num_sines < 1:
-            raise ValueError(f"steps and num_sines must be >= 1, got {self.steps}, {self.num_sines}")
+            raise ValueError(
+                f"steps and num_sines must be >= 1, got {self.steps}, {self.num_sines}"
+            )
         if not 0 < self.soft_fraction < self.hard_fraction <= 1:
             raise ValueError(
                 "need 0 < soft_fraction < hard_fraction <= 1, got "

@@ -6,7 +6,8 @@ camera alone: each world's key draws T_cam_W (tilt, azimuth, yaw as in ``TShapeC
 initial joint positions, and carries its own key on. Impure setup (MJCF, ``put_model``, the
 view check over every orientation the key may draw) happens once, in the constructor.
 
-Single-instance ``reset``/``step``; ``reset_batch``/``step_batch`` are their jitted vmaps.
+Single-instance ``reset``/``step``; ``reset_jit``/``step_jit`` are them jitted, and
+``reset_batch``/``step_batch`` their jitted vmaps (keys (B,), u (B, 3)).
 """
 
 from __future__ import annotations
@@ -97,12 +98,13 @@ class MJXWorld:
         config: the world's parameters; plane angles left None in it are drawn per world by
             ``reset``'s key (tilt uniform in [0, max_tilt_deg]), fixed ones are shared.
         init_fraction: reset draws q uniformly within this fraction of the joint ranges
-            (0: start at q = 0).
+            (0: every world starts at q = 0). Exploration from there: pass q0 to
+            ``explore_jax`` so its dead-reckoning starts where the world does.
 
     Raises ValueError if some orientation the key may draw takes the body out of view.
     """
 
-    def __init__(self, config: tshape.TShapeConfig | None = None, init_fraction: float = 0.0):
+    def __init__(self, config: tshape.TShapeConfig | None = None, init_fraction: float = 0.5):
         self.config = config = config if config is not None else tshape.TShapeConfig()
         if not 0 <= init_fraction <= 1:
             raise ValueError(f"init_fraction must lie in [0, 1], got {init_fraction}")
@@ -120,6 +122,10 @@ class MJXWorld:
         intr = config.intrinsics()
         self._intr = np.array([intr.fx, intr.fy, intr.cx, intr.cy], np.float32)
         self._size = (intr.width, intr.height)
+        # Jitted forms (reset/step themselves are plain, so they trace inside any jit/vmap;
+        # called eagerly they would dispatch MJX op by op, which takes minutes).
+        self.reset_jit = jax.jit(self.reset)
+        self.step_jit = jax.jit(self.step)
         self.reset_batch = jax.jit(jax.vmap(self.reset))
         self.step_batch = jax.jit(jax.vmap(self.step))
 
@@ -142,7 +148,9 @@ class MJXWorld:
         a = np.array([*cfg.hinge_xy_m, 0.0])
         disc = np.concatenate([ring + a, ring + a + [0, 0, cfg.thickness_m]])
         n_t = int(math.ceil(cfg.max_tilt_deg / 0.5)) + 1
-        tilts = [cfg.tilt_deg] if cfg.tilt_deg is not None else np.linspace(0, cfg.max_tilt_deg, n_t)
+        tilts = (
+            [cfg.tilt_deg] if cfg.tilt_deg is not None else np.linspace(0, cfg.max_tilt_deg, n_t)
+        )
         m = cfg.view_margin_px
         if cfg.yaw_deg is None:
             limit = min(intr.cx, intr.cy) - m
@@ -165,7 +173,9 @@ class MJXWorld:
             for t in tilts:
                 poses = [
                     tshape.camera_pose_in_plane(
-                        math.radians(t), math.radians(az), math.radians(cfg.yaw_deg),
+                        math.radians(t),
+                        math.radians(az),
+                        math.radians(cfg.yaw_deg),
                         cfg.camera_distance_m,
                     )
                     for az in azs
@@ -177,7 +187,9 @@ class MJXWorld:
                     [intr.fx * pc[..., 0] / pc[..., 2] + intr.cx,
                      intr.fy * pc[..., 1] / pc[..., 2] + intr.cy], -1,
                 )  # fmt: skip
-                bad = np.any((uv < lo) | (uv > hi), axis=(1, 2)) | np.any(pc[..., 2] <= cfg.near_m, 1)
+                bad = np.any((uv < lo) | (uv > hi), axis=(1, 2)) | np.any(
+                    pc[..., 2] <= cfg.near_m, 1
+                )
                 if np.any(bad):
                     az = azs[int(np.argmax(bad))]
                     raise ValueError(
@@ -236,7 +248,7 @@ class MJXWorld:
         qpos = jnp.asarray(qpos, jnp.float32)
         assert qpos.shape == (3,), qpos.shape
         data = mjx.make_data(self.model).replace(qpos=qpos)
-        data = mjx.forward(self.model, data)
+        data = mjx.kinematics(self.model, data)  # xpos/xmat; step() runs the full forward
         state = MJXState(
             data=data,
             T_cam_W=T_cam_W,

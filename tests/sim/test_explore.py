@@ -32,8 +32,7 @@ def _corners_in_view(cfg: tshape.TShapeConfig, q_traj: np.ndarray) -> np.ndarray
         pc = (pw - c) @ R_wc
         uv = tshape.project_np(pc, intr)
         ok.append(
-            np.all(pc[:, 2] > 0)
-            and np.all((uv >= 0) & (uv <= [intr.width - 1, intr.height - 1]))
+            np.all(pc[:, 2] > 0) and np.all((uv >= 0) & (uv <= [intr.width - 1, intr.height - 1]))
         )
     return np.array(ok)
 

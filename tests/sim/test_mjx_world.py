@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from kpservo.geometry.se3 import Pose
 from kpservo.sim import tshape
 from kpservo.sim.explore import ExploreConfig, explore, explore_jax
 from kpservo.sim.mjx_world import METRIC_KEYS, MJXWorld
@@ -23,11 +24,12 @@ def test_mjx_and_cpu_trajectories_agree(world):
     cpu = tshape.TShapeWorld(world.config)
     q0 = np.array([0.02, -0.03, 0.4])
     cpu.reset(qpos=q0)
-    state = world.reset(jax.random.key(0), qpos=jnp.asarray(q0), T_cam_W=cpu.T_cam_W)
+    T_cam_W = Pose(jnp.asarray(cpu.T_cam_W.R, jnp.float32), jnp.asarray(cpu.T_cam_W.t, jnp.float32))
     u = explore(11, cpu.joint_range, q0=q0, cfg=ExploreConfig(steps=40))
-    step = jax.jit(world.step)
+    with jax.debug_key_reuse(True):
+        state = world.reset_jit(jax.random.key(0), jnp.asarray(q0, jnp.float32), T_cam_W)
     for k in range(len(u)):
-        state = step(state, jnp.asarray(u[k], jnp.float32))
+        state = world.step_jit(state, jnp.asarray(u[k], jnp.float32))
         cpu.apply(u[k])
         if k % 10 == 9:
             np.testing.assert_allclose(np.asarray(state.data.qpos), cpu.qpos, atol=2e-5)
@@ -36,18 +38,23 @@ def test_mjx_and_cpu_trajectories_agree(world):
             np.testing.assert_allclose(np.asarray(P.t), T.t, atol=2e-5)
     # Forward kinematics from q agrees with MJX's xpos/xmat.
     Pq = world.pose_from_q(state.T_cam_W, state.data.qpos)
-    np.testing.assert_allclose(np.asarray(Pq.t), np.asarray(world.body_pose_cam(state).t), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(Pq.t), np.asarray(world.body_pose_cam(state).t), atol=1e-5
+    )
     assert int(state.step) == len(u)
 
 
 def test_batch_rollout_worlds_differ_and_stay_in_view(world):
     B, T = 6, 120
     keys = jax.random.split(jax.random.key(1), B)
+    explore_keys = jax.random.split(jax.random.key(2), B)
 
     @jax.jit
     def rollout(keys):
         states = world.reset_batch(keys)
-        us = jax.vmap(lambda k: explore_jax(k, world.joint_range))(keys)  # (B, T, 3)
+        us = jax.vmap(lambda k, q: explore_jax(k, world.joint_range, q))(
+            explore_keys, states.data.qpos
+        )
 
         def body(s, u):
             s = world.step_batch(s, u)
@@ -62,6 +69,8 @@ def test_batch_rollout_worlds_differ_and_stay_in_view(world):
     assert q.shape == (T, B, 3) and bool(jnp.all(jnp.isfinite(q)))
     assert bool(jnp.all(in_view)) and bool(jnp.all(s0.metrics["in_view"]))
     assert np.all(np.asarray(s.step) == T)
+    q0 = np.asarray(s0.data.qpos)  # initial states differ too
+    assert len(np.unique(np.round(q0, 5), axis=0)) == B
     # Worlds differ in plane orientation; every tilt within the configured bound.
     n = np.asarray(s.T_cam_W.R)[:, :, 2]  # plane normal in each camera frame
     tilt = np.degrees(np.arccos(np.clip(-n[:, 2], -1, 1)))
@@ -71,13 +80,6 @@ def test_batch_rollout_worlds_differ_and_stay_in_view(world):
     t = np.asarray(s.T_cam_W.t)
     np.testing.assert_allclose(t[:, :2], 0, atol=1e-5)
     np.testing.assert_allclose(t[:, 2], world.config.camera_distance_m, atol=1e-5)
-
-
-def test_reset_with_key_reuse_checking(world):
-    with jax.debug_key_reuse(True):
-        s = world.reset(jax.random.key(5))
-        s = world.step(s, jnp.array([0.01, 0.0, 0.1]))
-    assert bool(s.metrics["in_view"])
 
 
 def test_batch_world_rejects_planes_out_of_view():

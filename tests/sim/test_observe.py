@@ -39,10 +39,11 @@ def _truth(T: Pose, pts: np.ndarray):
     return tshape.project_np(pc, INTR), pc
 
 
-obs = jax.jit(observe, static_argnames=())
+obs = jax.jit(observe)
+N = 20000  # one size for every statistics test: one compilation
 
 
-def _run(profile, n=4000, key=0, q=(0.03, -0.02, 0.5)):
+def _run(profile, n=N, key=0, q=(0.03, -0.02, 0.5)):
     T = _pose(q)
     pts = sample_top_face(jax.random.key(100), n)
     uv, P, valid, st = obs(jax.random.key(key), profile, T, pts, INTR_A, ObsState.init(n))
@@ -52,7 +53,7 @@ def _run(profile, n=4000, key=0, q=(0.03, -0.02, 0.5)):
 
 def test_noiseless_profile_reproduces_the_truth():
     p = TrackerProfile(pixel_sigma_px=0.0, depth_sigma_rel=0.0)
-    uv, P, valid, st, uv_t, pc = _run(p, n=500)
+    uv, P, valid, st, uv_t, pc = _run(p)
     assert valid.all()
     np.testing.assert_allclose(uv, uv_t, atol=2e-3)
     np.testing.assert_allclose(P, pc, atol=2e-5)
@@ -60,7 +61,7 @@ def test_noiseless_profile_reproduces_the_truth():
 
 def test_pixel_noise_std_matches():
     p = TrackerProfile(pixel_sigma_px=0.7, depth_sigma_rel=0.0)
-    uv, P, valid, st, uv_t, _ = _run(p, n=20000)
+    uv, P, valid, st, uv_t, _ = _run(p)
     r = (uv - uv_t)[valid]
     assert abs(r.std(axis=0) - 0.7).max() < 0.02
     assert abs(r.mean(axis=0)).max() < 0.02
@@ -68,15 +69,15 @@ def test_pixel_noise_std_matches():
 
 def test_depth_noise_relative_std_matches():
     p = TrackerProfile(pixel_sigma_px=0.0, depth_sigma_rel=0.02)
-    uv, P, valid, st, uv_t, pc = _run(p, n=20000)
+    uv, P, valid, st, uv_t, pc = _run(p)
     rel = P[valid, 2] / pc[valid, 2] - 1
     assert abs(rel.std() - 0.02) < 0.0008 and abs(rel.mean()) < 0.0008
 
 
 def test_outlier_rate_and_jumps():
     p = TrackerProfile(pixel_sigma_px=0.5, outlier_rate=0.1, outlier_radius_px=30.0)
-    n = 20000
-    uv, P, valid, st, uv_t, pc = _run(p, n=n)
+    n = N
+    uv, P, valid, st, uv_t, pc = _run(p)
     flagged = np.asarray(st.outlier)
     se = np.sqrt(0.1 * 0.9 / n)
     assert abs(flagged.mean() - 0.1) < 4 * se
@@ -115,8 +116,8 @@ def test_outlier_takes_the_depth_of_the_surface_it_lands_on():
 
 def test_dropout_rate_matches():
     p = TrackerProfile(dropout_rate=0.15)
-    n = 20000
-    _, _, valid, _, _, _ = _run(p, n=n)
+    n = N
+    _, _, valid, _, _, _ = _run(p)
     assert abs((~valid).mean() - 0.15) < 4 * np.sqrt(0.15 * 0.85 / n)
 
 
@@ -145,8 +146,9 @@ def test_occlusion_bursts_are_persistent_markov_chains():
 
 @pytest.mark.parametrize("weight, lo, hi", [(1.0, 0.8, 1.01), (0.0, -0.1, 0.1)])
 def test_correlated_depth_noise(weight, lo, hi):
-    p = TrackerProfile(pixel_sigma_px=0.0, depth_sigma_rel=0.02, depth_corr_weight=weight,
-                       depth_corr_px=40.0)
+    p = TrackerProfile(
+        pixel_sigma_px=0.0, depth_sigma_rel=0.02, depth_corr_weight=weight, depth_corr_px=40.0
+    )
     T = _pose()
     a = sample_top_face(jax.random.key(7), 300)
     b = a + jnp.array([0.002, 0.0, 0.0])  # 2 mm apart: about 1 px
@@ -170,7 +172,7 @@ def test_quantise_and_vmap_over_worlds_and_profiles():
     Tb = jax.tree.map(lambda *x: jnp.stack(x), *Ts)
     keys = jax.random.split(jax.random.key(0), 3)
     st = jax.vmap(lambda _: ObsState.init(64))(jnp.arange(3))
-    uv, P, valid, st2 = jax.vmap(observe, in_axes=(0, None, 0, None, None, 0))(
+    uv, P, valid, st2 = jax.jit(jax.vmap(observe, in_axes=(0, None, 0, None, None, 0)))(
         keys, p, Tb, pts, INTR_A, st
     )
     assert uv.shape == (3, 64, 2) and P.shape == (3, 64, 3) and valid.shape == (3, 64)
@@ -179,7 +181,7 @@ def test_quantise_and_vmap_over_worlds_and_profiles():
     # vmap over profiles (a sweep cell): pixel sigma as a batched leaf.
     profiles = dataclasses.replace(p, pixel_sigma_px=jnp.array([0.1, 1.0, 3.0]), quantise=False)
     axes = TrackerProfile(0, None, None, None, None, None, None, None, None, quantise=False)
-    uvp, _, _, _ = jax.vmap(observe, in_axes=(None, axes, None, None, None, None))(
+    uvp, _, _, _ = jax.jit(jax.vmap(observe, in_axes=(None, axes, None, None, None, None)))(
         keys[0], profiles, Ts[0], pts, INTR_A, ObsState.init(64)
     )
     uv_t, _ = _truth(Ts[0], np.asarray(pts, float))

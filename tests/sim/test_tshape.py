@@ -6,11 +6,13 @@ import dataclasses
 import math
 
 import cv2
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 from _sim_corners import measure_corners
 
+from kpservo.geometry.se3 import Pose
 from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.sim.render import RGBDRenderer, procedural_texture
 from kpservo.sim.tshape import TShapeConfig, TShapeWorld
@@ -129,6 +131,11 @@ def test_kinematics_truth_and_twist():
         np.testing.assert_allclose(F.R[:, 2], T1.R[:, 2], atol=1e-12)
         hinge_cam = T1.R @ np.array([*cfg.hinge_xy_m, 0.0]) + T1.t
         np.testing.assert_allclose(F.t, hinge_cam, atol=1e-12)
+        # The paper's adjoint relation: u is the twist [(0, 0, w); (v1, v2, 0)] in F, and
+        # Ad(T_cam_F) maps it to the camera-frame twist (kpservo.geometry's adjoint).
+        Ad = np.asarray(Pose(jnp.asarray(F.R), jnp.asarray(F.t)).adjoint(), float)
+        tw_F = np.array([0.0, 0.0, u[2], u[0], u[1], 0.0])
+        np.testing.assert_allclose(Ad @ tw_F, w.body_twist_cam(u), atol=1e-6)
 
 
 def test_joint_limits_hold_and_actuator_mode_lags():

@@ -1,0 +1,2 @@
+# Re-identification matcher for goal, start and re-acquisition.
+name: xfeat

@@ -1,0 +1,2 @@
+# Plain frame-to-frame pyramidal LK (drifts under rotation; for ablations).
+name: lk

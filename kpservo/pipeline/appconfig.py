@@ -1,0 +1,175 @@
+"""Structured configs of the Hydra apps (``experiments/identify.py``, ``experiments/servo.py``).
+
+Dataclasses registered in Hydra's ConfigStore, so a typo, a wrong type or an unknown key fails
+at start-up with Hydra's message; ``validate`` adds the range checks (negative gains, fewer than
+3 keypoints, ...) by building the pipeline's own frozen configs, which raise ``ValueError``.
+Plain values, never config objects, reach jitted code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import field
+
+from omegaconf import MISSING  # noqa: F401  (re-exported for apps)
+
+from kpservo.pipeline.estimate import PoseEstimatorConfig
+from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
+from kpservo.pipeline.servo import ControllerConfig, ServoConfig
+from kpservo.pipeline.tshape_run import SceneConfig
+from kpservo.sim.explore import ExploreConfig
+from kpservo.sim.tshape import TShapeConfig
+
+
+@dataclasses.dataclass
+class WorldConf:
+    """The simulated T-shape (see kpservo.sim.tshape.TShapeConfig for every field)."""
+
+    name: str = "tshape"
+    seed: int = 0  # plane orientation, textures, start/goal, noise
+    width: int = 640  # pixels
+    height: int = 400  # pixels
+    fovy_deg: float = 35.0  # vertical field of view; 35° makes the T ~130 px wide at 1 m
+    camera_distance_m: float = 1.0  # camera to plane centre
+    tilt_deg: float | None = None  # plane tilt vs the optical axis (None: drawn ≤ max_tilt_deg)
+    max_tilt_deg: float = 30.0
+    yaw_deg: float | None = None  # joint axes vs camera axes (None: drawn)
+    slide_range_m: float = 0.08  # slides limited to ±this
+    hinge_range_deg: float = 120.0  # hinge limited to ±this
+    dt_s: float = 0.1  # control interval
+    substeps: int = 10  # physics steps per control interval
+    depth_sigma_rel: float = 0.02  # depth noise σ/z (OAK-D-like 2 %)
+    depth_noise_kind: str = "iid"  # "iid" or "correlated" (stereo-like)
+    depth_hole_rate: float = 0.0  # fraction of depth pixels with no reading
+
+    def build(self) -> TShapeConfig:
+        if self.name != "tshape":
+            raise ValueError(f"world.name={self.name!r}: only 'tshape' is simulated here")
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+        return TShapeConfig(**kw)
+
+
+@dataclasses.dataclass
+class TrackerConf:
+    name: str = "lk"  # temporal tracker: "lk" (pyramidal LK + forward–backward check)
+
+
+@dataclasses.dataclass
+class MatcherConf:
+    name: str = "sift"  # re-identification matcher: sift | orb | xfeat | xfeat+lighterglue
+
+
+@dataclasses.dataclass
+class ControllerConf:
+    kp: float = 0.2  # per-step proportional gain (paper)
+    kd: float = 0.3  # per-step derivative gain (paper)
+    derivative_alpha: float = 0.5  # low-pass on the error derivative, [0, 1)
+    u_max: list[float] | None = None  # per-actuator limit (None: no limit)
+    tol_t_m: float = 0.003  # convergence tolerance on the estimated translation error
+    tol_r_deg: float = 0.5  # ... and rotation error
+    hold_steps: int = 5  # steps the error must stay inside the tolerances
+    max_steps: int = 300  # give up after this many control steps
+    run_forever: bool = False  # stabilisation mode
+
+    def build(self) -> ControllerConfig:
+        kw = dataclasses.asdict(self)
+        kw["u_max"] = None if self.u_max is None else tuple(self.u_max)
+        return ControllerConfig(**kw)
+
+
+@dataclasses.dataclass
+class EstimatorConf:
+    num_hypotheses: int = 256  # RANSAC minimal samples per frame
+    threshold_m: float = 0.02  # inlier threshold on the 3-D residual
+    min_inliers: int = 8  # fewer = untrustworthy pose
+    refine: str = "ray"  # "ray" (covariance-weighted Gauss–Newton) or "none" (plain KU)
+    depth_sigma_rel: float = 0.02  # depth σ/z assumed by the refinement
+    pixel_sigma_px: float = 0.5  # keypoint σ assumed by the refinement
+
+    def build(self) -> PoseEstimatorConfig:
+        return PoseEstimatorConfig(**dataclasses.asdict(self))
+
+
+@dataclasses.dataclass
+class DepthConf:
+    method: str = "median"  # nearest | bilinear | median
+    window: int = 5  # median window, pixels (odd)
+    edge_threshold: float | None = None  # straddle rejection (fraction of z); None = off
+
+    def build(self) -> DepthSamplingConfig:
+        return DepthSamplingConfig(**dataclasses.asdict(self))
+
+
+@dataclasses.dataclass
+class IdentifyConf:
+    steps: int = 120  # T, excitation length (paper)
+    max_seeds: int = 1000  # keypoints seeded over the whole first image
+    min_displacement_px: float = 10.0  # moving-keypoint test (paper)
+    ratio_threshold: float = 10.0  # σ_d/σ_{d+1} rank threshold (paper)
+    translation_origin: str = "pivot"  # "pivot" (default) or "raw" (paper's KU translation)
+    robust_fit: bool = False  # Huber fit of M
+    save: str | None = "identification.npz"  # where to save (relative to the run dir)
+
+
+@dataclasses.dataclass
+class AppConf:
+    """Top level of identify.py / servo.py."""
+
+    world: WorldConf = field(default_factory=WorldConf)
+    tracker: TrackerConf = field(default_factory=TrackerConf)
+    matcher: MatcherConf = field(default_factory=MatcherConf)
+    controller: ControllerConf = field(default_factory=ControllerConf)
+    estimator: EstimatorConf = field(default_factory=EstimatorConf)
+    depth: DepthConf = field(default_factory=DepthConf)
+    identify: IdentifyConf = field(default_factory=IdentifyConf)
+    identification: str | None = None  # servo.py: reuse a saved identification (.npz)
+    q_filter_alpha: float = 0.0  # temporal smoothing of the measured q, [0, 1)
+    gt_baseline: bool = True  # also run the ground-truth-pose controller (paper Fig. 5)
+    rerun: bool = True  # write a rerun recording (run.rrd)
+    rerun_image_every: int = 2  # log every n-th image into the recording
+    progress: bool = True  # progress bars
+
+
+def register() -> None:
+    """Register the schema and the group defaults in Hydra's ConfigStore."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="app_schema", node=AppConf)
+    cs.store(group="world", name="schema_tshape", node=WorldConf)
+    cs.store(group="tracker", name="schema", node=TrackerConf)
+    cs.store(group="matcher", name="schema", node=MatcherConf)
+    cs.store(group="controller", name="schema", node=ControllerConf)
+
+
+def build(cfg) -> dict:
+    """OmegaConf config -> the pipeline's validated frozen configs (raises ValueError)."""
+    from omegaconf import OmegaConf
+
+    c: AppConf = OmegaConf.to_object(cfg)
+    est = c.estimator.build()
+    depth = c.depth.build()
+    world = c.world.build()
+    ident = IdentificationConfig(
+        tracker=c.tracker.name,
+        max_seeds=c.identify.max_seeds,
+        min_displacement_px=c.identify.min_displacement_px,
+        depth=depth,
+        estimator=est,
+        ratio_threshold=c.identify.ratio_threshold,
+        translation_origin=c.identify.translation_origin,
+        robust_fit=c.identify.robust_fit,
+        seed=c.world.seed,
+    )
+    servo = ServoConfig(
+        matcher=c.matcher.name,
+        tracker=c.tracker.name,
+        depth=depth,
+        estimator=est,
+        controller=c.controller.build(),
+        q_filter_alpha=c.q_filter_alpha,
+        seed=c.world.seed,
+    )
+    explore = ExploreConfig(steps=c.identify.steps, dt_s=world.dt_s)
+    return {"app": c, "world": world, "ident": ident, "servo": servo, "explore": explore,
+            "scene": SceneConfig()}  # fmt: skip

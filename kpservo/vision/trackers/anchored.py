@@ -1,0 +1,138 @@
+"""Drift-free LK: frame-to-frame LK, then every point re-anchored to its appearance in the
+first frame.
+
+Frame-to-frame LK accumulates a small bias each step when the body rotates (the square window's
+content rotates with it: ~0.25 px per 3° step here), so after 100 frames tracks are pixels off
+and poses are biased. Here each step (1) tracks prev → cur with LK and a forward–backward check,
+(2) fits the homography H from the reference seeds to those predictions (RANSAC; exact for a
+planar face, a good first order for any body), (3) warps the reference image by H so that the
+body looks as it does now, and (4) runs LK from the warped reference to the current frame
+starting at the prediction. Step (4) measures each point against the reference texture itself,
+so errors no longer add up (the classic template-update remedy of Matthews et al., PAMI 2004,
+"The template update problem", strategy 3).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import cv2
+import numpy as np
+
+from kpservo.vision.matchers.protocol import to_gray
+from kpservo.vision.trackers.protocol import Tracks, check_points, track_by_steps
+
+
+class AnchoredLKTracker:
+    """LK tracking re-anchored to the reference frame every step (no drift).
+
+    Args:
+        win_size, max_level, fb_threshold: of the frame-to-frame pass (see LKTracker).
+        anchor_win_size: LK window of the anchoring pass, pixels.
+        anchor_max_move_px: an anchored position farther than this from the frame-to-frame
+            prediction is rejected (the point is lost), pixels.
+        ransac_px: homography RANSAC reprojection threshold, pixels.
+    """
+
+    name = "lk_anchored"
+
+    def __init__(
+        self,
+        win_size: int = 21,
+        max_level: int = 3,
+        fb_threshold: float = 1.0,
+        anchor_win_size: int = 15,
+        anchor_max_move_px: float = 3.0,
+        ransac_px: float = 2.0,
+    ) -> None:
+        self.win = int(win_size)
+        self.max_level = int(max_level)
+        self.fb_threshold = float(fb_threshold)
+        self.anchor_win = int(anchor_win_size)
+        self.anchor_max_move = float(anchor_max_move_px)
+        self.ransac_px = float(ransac_px)
+        self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        self._ref: np.ndarray | None = None
+        self._uv_ref: np.ndarray | None = None
+        self._prev: np.ndarray | None = None
+        self._uv: np.ndarray | None = None
+        self._vis: np.ndarray | None = None
+
+    def _lk(self, a, b, p):
+        q, st, _ = cv2.calcOpticalFlowPyrLK(
+            a, b, p.reshape(-1, 1, 2), None, winSize=(self.win, self.win),
+            maxLevel=self.max_level, criteria=self.criteria,
+        )  # fmt: skip
+        return q.reshape(-1, 2), st.reshape(-1).astype(bool)
+
+    def _frame_to_frame(self, cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """prev → cur with a forward–backward check (Kalal et al., ICPR 2010)."""
+        uv, vis = self._uv.copy(), self._vis.copy()
+        alive = np.flatnonzero(vis)
+        if alive.size:
+            p0 = uv[alive]
+            p1, st1 = self._lk(self._prev, cur, p0)
+            pb, st2 = self._lk(cur, self._prev, p1)
+            fb = np.linalg.norm(pb - p0, axis=1)
+            h, w = cur.shape
+            inside = (p1[:, 0] >= 2) & (p1[:, 0] <= w - 3) & (p1[:, 1] >= 2) & (p1[:, 1] <= h - 3)
+            ok = st1 & st2 & np.isfinite(fb) & (fb <= self.fb_threshold) & inside
+            uv[alive[ok]] = p1[ok]
+            vis[alive[~ok]] = False
+        return uv, vis
+
+    def reset(self, image: np.ndarray, uv: np.ndarray) -> None:
+        self._ref = to_gray(image)
+        self._uv_ref = check_points(uv).copy()
+        self._prev = self._ref
+        self._uv = self._uv_ref.copy()
+        self._vis = np.ones(self._uv.shape[0], bool)
+
+    def step(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._ref is None:
+            raise RuntimeError("AnchoredLKTracker.step called before reset")
+        cur = to_gray(image)
+        if cur.shape != self._ref.shape:
+            raise ValueError(f"frame size changed from {self._ref.shape} to {cur.shape}")
+        uv_pred, vis = self._frame_to_frame(cur)
+        self._prev = cur
+        self._uv, self._vis = uv_pred, vis
+        idx = np.flatnonzero(vis)
+        if idx.size < 4:
+            return uv_pred.copy(), vis.copy()
+        H, inl = cv2.findHomography(
+            self._uv_ref[idx].astype(np.float64), uv_pred[idx].astype(np.float64),
+            cv2.RANSAC, self.ransac_px,
+        )  # fmt: skip
+        if H is None or not np.all(np.isfinite(H)):
+            return uv_pred.copy(), vis.copy()
+        h, w = cur.shape
+        warped = cv2.warpPerspective(self._ref, H, (w, h), flags=cv2.INTER_LINEAR)
+        # Every point is re-measured against the reference, the lost ones too: a point whose
+        # frame-to-frame track broke (occlusion, a fast turn) comes back once the homography
+        # predicts it well again.
+        start = cv2.perspectiveTransform(self._uv_ref.reshape(-1, 1, 2).astype(np.float64), H)
+        start = start.reshape(-1, 2).astype(np.float32)
+        guess = np.where(vis[:, None], uv_pred, start).astype(np.float32)
+        inside = (
+            (guess[:, 0] >= 2)
+            & (guess[:, 0] <= w - 3)
+            & (guess[:, 1] >= 2)
+            & (guess[:, 1] <= h - 3)
+        )
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(
+            warped, cur, start.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
+            winSize=(self.anchor_win, self.anchor_win), maxLevel=1, criteria=self.criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )  # fmt: skip
+        p1 = p1.reshape(-1, 2)
+        st = st.reshape(-1).astype(bool)
+        move = np.linalg.norm(p1 - guess, axis=1)
+        good = st & inside & np.isfinite(move) & (move <= self.anchor_max_move)
+        uv = np.where(good[:, None], p1, uv_pred).astype(np.float32)
+        vis = good
+        self._uv, self._vis = uv, vis  # the next frame-to-frame pass starts anchored
+        return uv.copy(), vis.copy()
+
+    def track(self, images: Iterable[np.ndarray], uv0: np.ndarray) -> Tracks:
+        return track_by_steps(self, images, uv0)

@@ -1,0 +1,168 @@
+"""Depth sampling, back-projection and colour/depth registration (kpservo.vision.camera)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from kpservo.vision.camera import (
+    DepthRegistration,
+    Intrinsics,
+    RGBDFrame,
+    back_project,
+    depth_edges,
+    estimate_depth_registration,
+    frame_points,
+    project,
+    sample_depth,
+)
+
+INTR = Intrinsics(300.0, 310.0, 79.5, 59.5, 160, 120)
+
+
+def _plane_depth(h=120, w=160):
+    """A tilted plane: z = 1 + 0.002 u + 0.001 v (smooth, no edge)."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    return (1.0 + 0.002 * u + 0.001 * v).astype(np.float32)
+
+
+def test_nearest_and_bilinear_match_numpy_reference():
+    d = _plane_depth()
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([0, 0], [159, 119], size=(200, 2))
+    z, ok = sample_depth(d, uv, method="nearest")
+    assert ok.all()
+    ref = d[np.floor(uv[:, 1] + 0.5).astype(int), np.floor(uv[:, 0] + 0.5).astype(int)]
+    np.testing.assert_array_equal(z, ref)
+    zb, okb = sample_depth(d, uv, method="bilinear")
+    assert okb.all()
+    # The plane is linear in (u, v), so bilinear interpolation is exact.
+    np.testing.assert_allclose(zb, 1.0 + 0.002 * uv[:, 0] + 0.001 * uv[:, 1], rtol=1e-6)
+
+
+def test_median_ignores_missing_and_matches_numpy():
+    rng = np.random.default_rng(1)
+    d = rng.uniform(1.0, 2.0, (40, 50)).astype(np.float32)
+    d[rng.random(d.shape) < 0.2] = 0.0
+    d[5, 5] = np.nan
+    uv = np.array([[10.2, 12.7], [25.0, 20.0], [5.4, 4.6]])
+    z, ok = sample_depth(d, uv, method="median", window=5, min_valid_fraction=0.3)
+    for k, (u, v) in enumerate(uv):
+        i, j = int(np.floor(v + 0.5)), int(np.floor(u + 0.5))
+        patch = d[i - 2 : i + 3, j - 2 : j + 3].astype(np.float64)
+        good = np.isfinite(patch) & (patch > 0)
+        assert ok[k]
+        assert z[k] == pytest.approx(np.median(patch[good]), rel=1e-6)
+
+
+def test_invalid_readings_and_positions():
+    d = _plane_depth()
+    d[10, 10] = 0.0
+    d[20, 20] = np.nan
+    d[30, 30] = np.inf
+    d[40, 40] = 9.0  # beyond max_depth
+    uv = np.array(
+        [[10, 10], [20, 20], [30, 30], [40, 40], [-1.0, 5], [5, 119.6], [np.nan, 3], [50, 50]]
+    )
+    for method in ("nearest", "bilinear", "median"):
+        z, ok = sample_depth(d, uv, method=method, max_depth=5.0, window=1)
+        np.testing.assert_array_equal(ok, [False] * 7 + [True])
+        assert np.all(z[~ok] == 0) and np.all(np.isfinite(z))
+
+
+def test_straddle_rejection_at_a_depth_edge():
+    d = np.full((60, 80), 2.0, np.float32)
+    d[:, :40] = 1.0  # edge between columns 39 and 40
+    uv = np.array([[39.5, 30.0], [20.0, 30.0], [38.0, 30.0], [60.0, 30.0]])
+    zb, okb = sample_depth(d, uv, method="bilinear", edge_threshold=0.05)
+    np.testing.assert_array_equal(okb, [False, True, True, True])
+    zb_off, okb_off = sample_depth(d, uv, method="bilinear")
+    assert okb_off[0] and zb_off[0] == pytest.approx(1.5)  # the blend no surface has
+    zm, okm = sample_depth(d, uv, method="median", window=7, edge_threshold=0.05)
+    np.testing.assert_array_equal(okm, [False, True, False, True])  # 38 is within 3 px
+    np.testing.assert_allclose(zm[okm], [1.0, 2.0])
+
+
+def test_bad_arguments_raise():
+    d = _plane_depth()
+    with pytest.raises(ValueError, match="method"):
+        sample_depth(d, np.zeros((1, 2)), method="cubic")
+    with pytest.raises(ValueError, match="uv"):
+        sample_depth(d, np.zeros((3,)))
+    with pytest.raises(ValueError, match="window"):
+        sample_depth(d, np.zeros((1, 2)), method="median", window=4)
+    with pytest.raises(ValueError, match="depth"):
+        sample_depth(np.zeros((2, 2, 2)), np.zeros((1, 2)))
+
+
+def test_empty_input():
+    z, ok = sample_depth(_plane_depth(), np.zeros((0, 2)), method="median")
+    assert z.shape == (0,) and ok.shape == (0,)
+
+
+def test_frame_points_round_trip_through_projection():
+    rng = np.random.default_rng(2)
+    d = _plane_depth()
+    frame = RGBDFrame(np.zeros((120, 160, 3), np.uint8), d, INTR, 0.0)
+    uv = rng.uniform([5, 5], [150, 110], size=(50, 2))
+    P, ok = frame_points(frame, uv, method="bilinear")
+    assert ok.all() and P.dtype == np.float32
+    np.testing.assert_allclose(project(P, INTR), uv, atol=1e-3)
+    z, _ = sample_depth(d, uv, method="bilinear")
+    P2, _ = back_project(uv, z, INTR)
+    np.testing.assert_allclose(P, P2)
+
+
+def test_registration_warp_moves_depth_by_the_similarity():
+    intr = Intrinsics(200.0, 200.0, 80.0, 60.0, 160, 120)
+    d = np.full((120, 160), 2.0, np.float32)
+    d[50:70, 60:100] = 1.0  # a box
+    reg = DepthRegistration(0.9, -5.0, 3.0)
+    dc = reg.warp_depth(d, intr)
+    # Box corners map by u_c = 0.9 (u_d - 80) + 80 - 5, v_c = 0.9 (v_d - 60) + 60 + 3.
+    uc = reg.depth_to_colour(np.array([[60.0, 50.0], [99.0, 69.0]]), intr)
+    box = dc < 1.5
+    ii, jj = np.nonzero(box)
+    assert abs(jj.min() - uc[0, 0]) <= 1 and abs(jj.max() - uc[1, 0]) <= 1
+    assert abs(ii.min() - uc[0, 1]) <= 1 and abs(ii.max() - uc[1, 1]) <= 1
+    ci = reg.colour_intrinsics(intr)
+    assert ci.fx == pytest.approx(180.0) and ci.cx == pytest.approx(75.0)
+    assert DepthRegistration().warp_depth(d, intr) is not None
+    with pytest.raises(ValueError):
+        DepthRegistration(0.0)
+
+
+def test_registration_is_recovered_from_edges():
+    """Depth boxes and a colour image whose box edges sit at a known similarity of them."""
+    h, w = 240, 320
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, w, h)
+    rng = np.random.default_rng(3)
+    truth = DepthRegistration(0.92, -6.0, 4.0)
+    depths, rgbs = [], []
+    for _ in range(2):
+        d = np.full((h, w), 3.0, np.float32)
+        rgb = np.full((h, w, 3), 128, np.uint8)
+        for _ in range(6):
+            u0, v0 = rng.integers(20, w - 80), rng.integers(20, h - 70)
+            bw, bh = rng.integers(25, 60), rng.integers(25, 50)
+            z = rng.uniform(1.0, 2.5)
+            d[v0 : v0 + bh, u0 : u0 + bw] = z
+            c = truth.depth_to_colour(np.array([[u0, v0], [u0 + bw - 1, v0 + bh - 1]]), intr)
+            col = tuple(int(x) for x in rng.integers(0, 256, 3))
+            cv2.rectangle(rgb, tuple(np.rint(c[0]).astype(int)), tuple(np.rint(c[1]).astype(int)),
+                          col, -1)  # fmt: skip
+        depths.append(d)
+        rgbs.append(rgb)
+    reg, info = estimate_depth_registration(rgbs, depths, intr)
+    assert reg.scale == pytest.approx(truth.scale, abs=0.011)
+    assert reg.du == pytest.approx(truth.du, abs=1.5) and reg.dv == pytest.approx(truth.dv, abs=1.5)
+    assert info["cost"] < info["cost_identity"]
+
+
+def test_depth_edges_mark_the_near_side():
+    d = np.full((10, 10), 2.0, np.float32)
+    d[:, :5] = 1.0
+    d[0, 0] = 0.0  # a hole is not an edge
+    e = depth_edges(d)
+    assert e[:, 4].all() and not e[:, 5].any() and e.sum() == 10
