@@ -143,35 +143,17 @@ class PoseEstimator:
         return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
 
     def batch(self, P0: np.ndarray, P: np.ndarray, valid: np.ndarray) -> list[PoseEstimate]:
-        """Frames at once: P0 (N, 3), P (T, N, 3), valid (T, N) -> T estimates (vmapped)."""
-        T, n = valid.shape
-        size = bucket_size(n)
-        P0 = np.asarray(P0, np.float32)
+        """Frames in turn: P0 (N, 3), P (T, N, 3), valid (T, N) -> T estimates.
+
+        A loop over the single-frame kernel rather than a vmap: on a CPU the per-frame work is
+        small, and the loop reuses the servo loop's compiled function instead of compiling a
+        second, batched one (~10 s here). The batch engine (kpservo.batch) vmaps instead.
+        """
         P = np.asarray(P, np.float32)
-        valid = np.asarray(valid, bool) & np.all(np.isfinite(P), 2) & np.all(np.isfinite(P0), 1)
-        P0p = _pad(np.where(np.all(np.isfinite(P0), 1)[:, None], P0, 0.0), size)
-        Pp = np.stack([_pad(np.where(valid[k][:, None], P[k], 0.0), size) for k in range(T)])
-        vp = np.stack([_pad(valid[k], size, False) for k in range(T)])
-        keys = jax.random.split(jax.random.fold_in(self._key, 10_000_019 + self._calls), T)
-        self._calls += 1
-        zeros = jnp.zeros((size, 2), jnp.float32)
-        fn = jax.vmap(
-            lambda k, p, v: _estimate(k, jnp.asarray(P0p), p, v, zeros, zeros, self.intr, self.cfg)
-        )
-        pose, inl, nin, rms, ok = fn(keys, jnp.asarray(Pp), jnp.asarray(vp))
-        out = []
-        for k in range(T):
-            out.append(
-                PoseEstimate(
-                    np.asarray(pose.R[k], np.float64),
-                    np.asarray(pose.t[k], np.float64),
-                    np.asarray(inl[k])[:n],
-                    int(nin[k]),
-                    float(rms[k]),
-                    bool(ok[k]),
-                )
-            )
-        return out
+        valid = np.asarray(valid, bool)
+        if P.ndim != 3 or valid.shape != P.shape[:2]:
+            raise ValueError(f"P must be (T, N, 3) with valid (T, N), got {P.shape}, {valid.shape}")
+        return [self(P0, P[k], valid[k]) for k in range(P.shape[0])]
 
 
 def pose_of(est: PoseEstimate) -> Pose:

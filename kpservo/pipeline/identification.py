@@ -88,6 +88,28 @@ class IdentificationConfig:
     robust_fit: bool = False
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.max_seeds < 3:
+            raise ValueError(
+                f"max_seeds must be >= 3 (a pose needs 3 keypoints), got {self.max_seeds}"
+            )
+        if not self.min_displacement_px > 0:
+            raise ValueError(
+                f"min_displacement_px must be positive, got {self.min_displacement_px}"
+            )
+        if not 0.0 <= self.min_visible_fraction <= 1.0:
+            raise ValueError(
+                f"min_visible_fraction must lie in [0, 1], got {self.min_visible_fraction}"
+            )
+        if self.edge_margin_px < 0 or self.body_seed_spacing_px < 0:
+            raise ValueError("edge_margin_px and body_seed_spacing_px must be >= 0")
+        if not self.ratio_threshold >= 1.0:
+            raise ValueError(f"ratio_threshold must be >= 1, got {self.ratio_threshold}")
+        if self.translation_origin not in ("pivot", "raw"):
+            raise ValueError(
+                f"translation_origin must be 'pivot' or 'raw', got {self.translation_origin!r}"
+            )
+
 
 @dataclasses.dataclass
 class Identification:

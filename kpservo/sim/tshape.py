@@ -614,8 +614,10 @@ class TShapeWorld:
         self.data.qvel[:] = 0.0
 
     def capture(self, noisy: bool = True) -> RGBDFrame:
-        """Render the current state: RGB and metric depth (with the config's depth noise
-        unless ``noisy=False``)."""
+        """Render the current state: RGB and metric z-depth (with the config's depth noise
+        unless ``noisy=False``). With MSAA on (``antialias_samples`` > 0) a pixel on a depth
+        edge reads one of the two surfaces (the resolve picks one sample); interior pixels
+        are exact (top face: micrometres from the true plane)."""
         if self._renderer is None:
             self._renderer = _render.RGBDRenderer(self.model, self.config.width, self.config.height)
         rgb, depth = self._renderer.render(self.data, self.camera_id)

@@ -187,6 +187,8 @@ def sample_depth(
     h, w = depth.shape
     n = uv.shape[0]
     z_out = np.zeros(n, dtype=np.float32)
+    if n == 0:
+        return z_out, np.zeros(0, bool)
     ok = np.all(np.isfinite(uv), axis=1)
     u = np.where(ok, uv[:, 0], -1e9)
     v = np.where(ok, uv[:, 1], -1e9)
@@ -229,15 +231,15 @@ def sample_depth(
         inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
         patch = d64[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)].reshape(n, -1)
         pgood = (good[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)] & inside).reshape(n, -1)
-        frac = pgood.mean(axis=1) if n else np.zeros(0)
+        frac = pgood.mean(axis=1)
         ok &= frac >= min_valid_fraction
         ok &= pgood.any(axis=1)
         masked = np.where(pgood, patch, np.nan)
         # All-NaN rows (no valid reading in the window) are already invalid: silence NumPy.
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            z = np.nanmedian(masked, axis=1) if n else np.zeros(0)
-            if edge_threshold is not None and n:
+            z = np.nanmedian(masked, axis=1)
+            if edge_threshold is not None:
                 spread = np.nanmax(masked, axis=1) - np.nanmin(masked, axis=1)
                 ok &= spread <= edge_threshold * z
         z = np.where(ok, z, 0.0)

@@ -196,7 +196,9 @@ class RotRefMatcher:
             f = self.matcher.detect(rot, rmask)
             if len(f) == 0 or tree is None:
                 self.references.append(
-                    RotatedReference(angle, A, f.subset(np.zeros(0, np.int64)), np.zeros(0, np.int64))
+                    RotatedReference(
+                        angle, A, f.subset(np.zeros(0, np.int64)), np.zeros(0, np.int64)
+                    )
                 )
                 continue
             back = apply_affine(invert_affine(A), f.kpts)

@@ -66,9 +66,12 @@ class RerunLogger:
         self._camera(frame)
         self.rec.set_time(timeline, sequence=int(step))
         if step % self.image_every == 0:
-            self.rec.log("camera/rgb", rr.Image(frame.rgb))
-            depth = np.nan_to_num(frame.depth, nan=0.0).astype(np.float32)
-            self.rec.log("camera/depth", rr.DepthImage(depth, meter=1.0))
+            # JPEG for colour and millimetre uint16 for depth keep a 400-frame run ~20 MB.
+            self.rec.log("camera/rgb", rr.Image(frame.rgb).compress(jpeg_quality=85))
+            if step % (5 * self.image_every) == 0:
+                depth_mm = np.nan_to_num(frame.depth, nan=0.0) * 1000.0
+                depth_mm = np.clip(depth_mm, 0, 65535).astype(np.uint16)
+                self.rec.log("camera/depth", rr.DepthImage(depth_mm, meter=1000.0))
         if uv is not None and len(uv):
             self.rec.log("camera/rgb/keypoints", rr.Points2D(np.asarray(uv), radii=2.0))
         if points is not None and len(points):

@@ -252,6 +252,18 @@ def test_plane_that_takes_the_body_out_of_view_fails(kwargs):
         TShapeWorld(TShapeConfig(seed=0, **kwargs))
 
 
+def test_texture_file_is_used_on_the_top_face(tmp_path):
+    p = tmp_path / "red.png"
+    img = np.zeros((64, 64, 3), np.uint8)
+    img[..., 2] = 255  # BGR on disk: pure red
+    cv2.imwrite(str(p), img)
+    with TShapeWorld(TShapeConfig(seed=1, top_texture=str(p))) as w:
+        frame = w.capture(noisy=False)
+        mask = cv2.erode(_top_mask(w).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    rgb = frame.rgb[mask].astype(float)
+    assert rgb[:, 0].mean() > 150 and rgb[:, 1].mean() < 30 and rgb[:, 2].mean() < 30
+
+
 def test_unreadable_texture_fails(tmp_path):
     p = tmp_path / "not_an_image.png"
     p.write_text("hello")

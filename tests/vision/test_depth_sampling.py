@@ -122,7 +122,7 @@ def test_registration_warp_moves_depth_by_the_similarity():
     dc = reg.warp_depth(d, intr)
     # Box corners map by u_c = 0.9 (u_d - 80) + 80 - 5, v_c = 0.9 (v_d - 60) + 60 + 3.
     uc = reg.depth_to_colour(np.array([[60.0, 50.0], [99.0, 69.0]]), intr)
-    box = dc < 1.5
+    box = (dc > 0) & (dc < 1.5)
     ii, jj = np.nonzero(box)
     assert abs(jj.min() - uc[0, 0]) <= 1 and abs(jj.max() - uc[1, 0]) <= 1
     assert abs(ii.min() - uc[0, 1]) <= 1 and abs(ii.max() - uc[1, 1]) <= 1

@@ -86,9 +86,7 @@ class Matches:
     ) -> Matches:
         idx0 = np.asarray(idx0, np.int64)
         idx1 = np.asarray(idx1, np.int64)
-        return Matches(
-            idx0, idx1, f0.kpts[idx0], f1.kpts[idx1], np.asarray(scores, np.float32)
-        )
+        return Matches(idx0, idx1, f0.kpts[idx0], f1.kpts[idx1], np.asarray(scores, np.float32))
 
     def subset(self, keep: np.ndarray) -> Matches:
         return Matches(

@@ -4,7 +4,15 @@ from kpservo.vision.trackers.anchored import AnchoredLKTracker
 from kpservo.vision.trackers.lk import LKTracker, seed_points
 from kpservo.vision.trackers.protocol import Tracker, Tracks, track_by_steps
 
-__all__ = ["AnchoredLKTracker", "LKTracker", "Tracker", "Tracks", "seed_points", "track_by_steps", "make_tracker"]
+__all__ = [
+    "AnchoredLKTracker",
+    "LKTracker",
+    "Tracker",
+    "Tracks",
+    "seed_points",
+    "track_by_steps",
+    "make_tracker",
+]
 
 
 def make_tracker(name: str, **kwargs) -> Tracker:

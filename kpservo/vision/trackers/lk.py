@@ -119,7 +119,10 @@ class LKTracker:
             h, w = cur.shape
             b = self.border
             inside = (
-                (p1[:, 0] >= b) & (p1[:, 0] <= w - 1 - b) & (p1[:, 1] >= b) & (p1[:, 1] <= h - 1 - b)
+                (p1[:, 0] >= b)
+                & (p1[:, 0] <= w - 1 - b)
+                & (p1[:, 1] >= b)
+                & (p1[:, 1] <= h - 1 - b)
             )
             ok = st1 & st2 & np.isfinite(fb) & (fb <= self.fb_threshold) & inside
             if self.refine:
@@ -194,7 +197,9 @@ class _Templates:
             c2, A2, z2 = self._align_robust(img, idx[redo], c[redo], A[redo], iters)
             better = z2 > z1[redo]
             c1[redo[better]], A1[redo[better]], z1[redo[better]] = (
-                c2[better], A2[better], z2[better]
+                c2[better],
+                A2[better],
+                z2[better],
             )
         return c1, A1, z1
 

@@ -1,0 +1,116 @@
+"""Acceptance run of the end-to-end T-shape PBVS over many seeds (issue 6).
+
+Each seed draws a plane orientation, a start and a goal; the full pixel-level pipeline runs
+(identification, SIFT goal/start matching, anchored-LK servo) beside the ground-truth-pose
+controller on the same scene. Writes results/servo_seeds[_<noise>].json and a markdown table.
+
+    python scripts/servo_seeds.py --seeds 20 --noise iid
+    python scripts/servo_seeds.py --seeds 20 --noise correlated
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from kpservo.pipeline.identification import IdentificationConfig  # noqa: E402
+from kpservo.pipeline.servo import ServoConfig  # noqa: E402
+from kpservo.pipeline.estimate import PoseEstimatorConfig  # noqa: E402
+from kpservo.pipeline.tshape_run import run_tshape  # noqa: E402
+from kpservo.sim.tshape import TShapeConfig  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--noise", choices=["iid", "correlated"], default="iid")
+    ap.add_argument("--refine", choices=["ray", "none"], default="ray")
+    ap.add_argument(
+        "--tol-t-mm", type=float, default=5.0, help="acceptance: true translation error"
+    )
+    ap.add_argument("--tol-r-deg", type=float, default=1.0, help="acceptance: true rotation error")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+
+    rows = []
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        world = TShapeConfig(
+            seed=seed, fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0,
+            depth_noise_kind=args.noise,
+        )  # fmt: skip
+        est = PoseEstimatorConfig(refine=args.refine)
+        t0 = time.perf_counter()
+        run = run_tshape(world, IdentificationConfig(estimator=est, seed=seed),
+                         ServoConfig(estimator=est, seed=seed))  # fmt: skip
+        dims = run.ident.dims
+        ok = (
+            run.servo.converged
+            and run.final_error["translation_m"] <= args.tol_t_mm * 1e-3
+            and run.final_error["rotation_deg"] <= args.tol_r_deg
+        )
+        row = {
+            "seed": seed,
+            "dims": list(dims),
+            "dims_correct": dims == (2, 1),
+            "converged": bool(run.servo.converged),
+            "steps": int(run.servo.steps),
+            "final_t_mm": 1e3 * run.final_error["translation_m"],
+            "final_r_deg": run.final_error["rotation_deg"],
+            "success": bool(ok and run.servo.steps <= 300),
+            "gt_converged": bool(run.gt_servo.converged),
+            "gt_steps": int(run.gt_servo.steps),
+            "gt_final_t_mm": 1e3 * run.gt_final_error["translation_m"],
+            "gt_final_r_deg": run.gt_final_error["rotation_deg"],
+            "median_step_compute_ms": 1e3 * float(np.median(run.servo.log["step_s"])),
+            "wall_s": time.perf_counter() - t0,
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+    def med(k):
+        return float(np.median([r[k] for r in rows]))
+
+    summary = {
+        "noise": args.noise,
+        "refine": args.refine,
+        "seeds": args.seeds,
+        "dims_correct": int(sum(r["dims_correct"] for r in rows)),
+        "success": int(sum(r["success"] for r in rows)),
+        "median_final_t_mm": med("final_t_mm"),
+        "median_final_r_deg": med("final_r_deg"),
+        "gt_median_final_t_mm": med("gt_final_t_mm"),
+        "gt_median_final_r_deg": med("gt_final_r_deg"),
+        "median_steps": med("steps"),
+        "gt_median_steps": med("gt_steps"),
+        "machine": {"processor": platform.processor(), "node": platform.machine()},
+    }
+    summary["ratio_t_vs_gt"] = summary["median_final_t_mm"] / max(
+        summary["gt_median_final_t_mm"], 1e-9
+    )
+    summary["ratio_r_vs_gt"] = summary["median_final_r_deg"] / max(
+        summary["gt_median_final_r_deg"], 1e-9
+    )
+    out = (
+        args.out
+        or Path(__file__).resolve().parents[1]
+        / "results"
+        / f"servo_seeds_{args.noise}_{args.refine}.json"
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"summary": summary, "rows": rows}, indent=2))
+    print(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()
