@@ -42,5 +42,12 @@ ransac:
   min_inliers: 6
   seed: 0
 
+refine:                # ray-aware Gauss-Newton on the RANSAC inliers
+  enabled: true
+  sigma_px: 1.0
+  depth_k: 0.003
+  iterations: 5
+  huber: 2.0
+
 baseline: true
 plot: true

@@ -13,7 +13,8 @@ Two estimators run side by side on the same frames:
 - ours (config below, defaults picked by measurement, see docs/architecture.md): depth
   registered to colour by a similarity fitted to the sequence's own edges (no ground truth),
   then matcher + depth sampling with straddle rejection + RANSAC-Kabsch, direct to frame 0,
-  falling back to chaining through the previous frame when frame 0 has too few inliers.
+  falling back to chaining through the previous frame when frame 0 has too few inliers, and
+  a ray-aware Gauss–Newton refinement on the RANSAC inliers.
 
 Writes into the Hydra run dir: ``metrics.json`` (``rotation_error_deg`` and
 ``translation_error_m``, each ``{median, p90}`` over frames 1..T-1, for ours; the same for
@@ -93,6 +94,15 @@ class RansacConf:
 
 
 @dataclasses.dataclass
+class RefineConf:
+    enabled: bool = True  # ray-aware Gauss–Newton on the RANSAC inliers
+    sigma_px: float = 1.0  # keypoint noise across the ray, pixels
+    depth_k: float = 0.003  # depth noise along the ray: sigma_z = depth_k * z^2 (Kinect-like)
+    iterations: int = 5
+    huber: float = 2.0  # Huber threshold on the Mahalanobis residual
+
+
+@dataclasses.dataclass
 class RelativePoseConf:
     data_dir: str = MISSING  # folder in the 7-Scenes / tsdf-fusion layout
     depth_scale: float = 1e-3  # metres per raw depth unit (7-Scenes: millimetres)
@@ -105,6 +115,7 @@ class RelativePoseConf:
     depth: DepthConf = dataclasses.field(default_factory=DepthConf)
     registration: RegistrationConf = dataclasses.field(default_factory=RegistrationConf)
     ransac: RansacConf = dataclasses.field(default_factory=RansacConf)
+    refine: RefineConf = dataclasses.field(default_factory=RefineConf)
     baseline: bool = True  # also run the plain SIFT baseline on the same frames
     plot: bool = True  # write errors.png
 
@@ -142,6 +153,58 @@ def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacCon
     return T, np.asarray(res.inliers)[:n], bool(res.ok)
 
 
+def _hat(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack(
+        [np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1),
+         np.stack([-v[:, 1], v[:, 0], z], 1)], axis=1)  # fmt: skip
+
+
+def point_covariance(X: np.ndarray, fx: float, sigma_px: float, depth_k: float) -> np.ndarray:
+    """(N, 3) back-projected points -> (N, 3, 3) covariances: σ_l = z σ_px / f across the ray,
+    σ_r = √(σ_l² + (k z²)²) along it (depth noise grows as z², Khoshelham & Elberink 2012)."""
+    z = X[:, 2]
+    ray = X / np.linalg.norm(X, axis=1, keepdims=True)
+    var_l = (z * sigma_px / fx) ** 2
+    var_r = var_l + (depth_k * z * z) ** 2
+    return var_l[:, None, None] * np.eye(3) + (var_r - var_l)[:, None, None] * (
+        ray[:, :, None] * ray[:, None, :]
+    )
+
+
+def refine_pose_ray(T: np.ndarray, P: np.ndarray, Q: np.ndarray, fx: float,
+                    rc: RefineConf) -> np.ndarray:  # fmt: skip
+    """Ray-aware refinement of T (P -> Q): Gauss–Newton on Σ_i ρ(r_iᵀ S_i⁻¹ r_i) with
+    r_i = q_i − (R p_i + t), S_i = C(q_i) + R C(p_i) Rᵀ and ρ Huber. Depth noise is far larger
+    along the ray than across it; plain Kabsch weighs both alike and lets the far, noisy
+    points pull the pose (MEASURED.md: ray-aware weighting + Gauss–Newton, 0.44° -> 0.14°).
+    P, Q: (N, 3) float64 metres (inliers); returns (4, 4)."""
+    if len(P) < 3:
+        return T
+    from scipy.spatial.transform import Rotation
+
+    R, t = T[:3, :3].copy(), T[:3, 3].copy()
+    CP = point_covariance(P, fx, rc.sigma_px, rc.depth_k)
+    CQ = point_covariance(Q, fx, rc.sigma_px, rc.depth_k)
+    for _ in range(rc.iterations):
+        W = np.linalg.inv(CQ + R @ CP @ R.T)
+        RP = P @ R.T
+        r = Q - (RP + t)
+        J = np.concatenate([-_hat(RP), np.broadcast_to(np.eye(3), (len(P), 3, 3))], axis=2)
+        m = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r, W, r), 1e-300))
+        h = np.where(m < rc.huber, 1.0, rc.huber / m)
+        JW = np.einsum("n,nki,nkl->nil", h, J, W)
+        dx = np.linalg.solve(np.einsum("nil,nlj->ij", JW, J), np.einsum("nil,nl->i", JW, r))
+        R = Rotation.from_rotvec(dx[:3]).as_matrix() @ R  # left perturbation: R p -> exp(δ) R p
+        t = t + dx[3:]
+        if np.linalg.norm(dx) < 1e-10:
+            break
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, t
+    return out if np.all(np.isfinite(out)) else T
+
+
 @dataclasses.dataclass
 class Estimator:
     """One configured estimator: matcher + depth sampling + RANSAC (+ registration)."""
@@ -154,6 +217,7 @@ class Estimator:
     depth_intrinsics: Intrinsics  # of the raw depth maps
     mode: str = "direct"
     chain_min_inliers: int = 30
+    refine: RefineConf | None = None
 
     def prepare(self, frame):
         depth = self.registration.warp_depth(frame.depth, self.depth_intrinsics)
@@ -171,6 +235,9 @@ class Estimator:
         Pa, _ = back_project(m.kpts0, za, self.intrinsics)
         Pb, _ = back_project(m.kpts1, zb, self.intrinsics)
         T, inl, ok = fit_pose(key, Pa, Pb, va & vb, self.ransac)
+        if ok and self.refine is not None and self.refine.enabled:
+            T = refine_pose_ray(T, Pa[inl].astype(np.float64), Pb[inl].astype(np.float64),
+                                self.intrinsics.fx, self.refine)  # fmt: skip
         return T, int(inl.sum()), len(m), ok
 
     def run(self, frames) -> list[dict]:
@@ -250,7 +317,8 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
     if cfg.mode not in ("direct", "chain", "auto"):
         raise ValueError(f"mode must be direct, chain or auto, got {cfg.mode!r}")
     est = Estimator(matcher, depth_kwargs, cfg.ransac, reg.colour_intrinsics(folder.intrinsics),
-                    reg, folder.intrinsics, cfg.mode, cfg.chain_min_inliers)  # fmt: skip
+                    reg, folder.intrinsics, cfg.mode, cfg.chain_min_inliers,
+                    cfg.refine)  # fmt: skip
     return est, info
 
 

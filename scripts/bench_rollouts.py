@@ -102,13 +102,19 @@ def peak_rates() -> dict:
     a = jnp.ones((n, n), jnp.float32)
     mm = jax.jit(lambda a: a @ a)
     t_mm = _median_time(lambda: mm(a).block_until_ready(), 5)
-    x = jnp.ones((32 * 1024 * 1024,), jnp.float32)  # 128 MiB
-    cp = jax.jit(lambda x: x * 2.0)
-    t_cp = _median_time(lambda: cp(x).block_until_ready(), 5)
+    # In-place (donated) x*2 over 256 MiB: reads and writes every byte, no fresh pages.
+    cp = jax.jit(lambda x: x * 2.0, donate_argnums=0)
+    box = [jnp.ones((64 * 1024 * 1024,), jnp.float32)]
+
+    def copy():
+        box[0] = cp(box[0])
+        box[0].block_until_ready()
+
+    t_cp = _median_time(copy, 5)
     return {
         "flops_per_s": 2 * n**3 / t_mm,
-        "bytes_per_s": 2 * x.nbytes / t_cp,
-        "source": f"measured: {n}x{n} fp32 matmul, 128 MiB copy (x*2)",
+        "bytes_per_s": 2 * box[0].nbytes / t_cp,
+        "source": f"measured: {n}x{n} fp32 matmul, 256 MiB in-place x*2",
     }
 
 
@@ -393,7 +399,10 @@ class EngineBench:
             f_c, b_c = cost(control_only, problem1, carry1)
             f_s, b_s = cost(substep, carry1)
             f_k, b_k = cost(kin, carry1)
+        per_world = lambda tree: sum(x.nbytes for x in jax.tree_util.tree_leaves(tree)) / b
         return {
+            # Compulsory traffic: the carry read and written once, the constants read once.
+            "bytes_compulsory_per_step": 2 * per_world(carry) + per_world(problem),
             "flops_control": f_c,
             "bytes_control": b_c,
             "flops_physics": cfg.substeps * f_s + f_k,
@@ -491,14 +500,18 @@ def main(argv=None) -> int:
     # Floor from FLOPs and bytes.
     b_cost = min(256, max_b)
     cost = bench.step_cost(b_cost)
+    # XLA's "bytes accessed" sums every fusion's operands (mostly cache-resident here), so it
+    # bounds traffic from above; the floor uses the compulsory traffic (state in and out).
     t_flop = cost["flops_per_step"] / peaks["flops_per_s"]
-    t_byte = cost["bytes_per_step"] / peaks["bytes_per_s"]
+    t_byte = cost["bytes_compulsory_per_step"] / peaks["bytes_per_s"]
     floor_rate = 1.0 / max(t_flop, t_byte)
     cost.update(
         analytic_ransac_flops=analytic_ransac_flops(
             config.num_keypoints, config.num_hypotheses, config.ransac_lo_iterations
         ),
         floor_steps_per_s=floor_rate,
+        floor_if_all_bytes_from_memory_steps_per_s=1.0
+        / max(t_flop, cost["bytes_per_step"] / peaks["bytes_per_s"]),
         bound="compute" if t_flop >= t_byte else "memory",
         best_fraction_of_floor=best["steps_per_s"] / floor_rate,
     )
@@ -506,7 +519,8 @@ def main(argv=None) -> int:
         f"\nper control step: {cost['flops_per_step'] / 1e6:.3f} MFLOP "
         f"(control {cost['flops_control'] / 1e6:.3f}, physics {cost['flops_physics'] / 1e6:.3f}; "
         f"RANSAC by hand {cost['analytic_ransac_flops'] / 1e6:.3f}), "
-        f"{cost['bytes_per_step'] / 1e6:.3f} MB accessed (XLA cost analysis)"
+        f"{cost['bytes_per_step'] / 1e6:.3f} MB accessed (XLA, upper bound), "
+        f"{cost['bytes_compulsory_per_step'] / 1e3:.1f} kB compulsory (state in/out, constants)"
     )
     print(
         f"floor: {_fmt_rate(floor_rate)} steps/s ({cost['bound']}-bound); best measured "

@@ -328,6 +328,7 @@ class Reidentifier:
             wrapped in RotRefMatcher with ``num_refs`` rotated references; paper: XFeat, 12).
         reference: I_0 (H, W, 3) uint8. mask: (H, W) bool, the body in I_0.
         crop_margin_px: detect only around the masks (see CropMatcher); None = whole image.
+        use_2d_inliers: "+rotref" only: keep the best reference's 2-D RANSAC inliers.
     """
 
     def __init__(
@@ -339,10 +340,12 @@ class Reidentifier:
         num_refs: int = 12,
         crop_margin_px: int | None = 16,
         matcher_kwargs: dict | None = None,
+        use_2d_inliers: bool = True,
     ) -> None:
         if method not in REID_METHODS:
             raise ValueError(f"unknown re-identification method {method!r}; use {REID_METHODS}")
         self.method = method
+        self.use_2d_inliers = bool(use_2d_inliers)
         base_name, rotref = (method[: -len("+rotref")], True) if method.endswith("+rotref") else (
             method, False)  # fmt: skip
         base = make_matcher(base_name, **(matcher_kwargs or {}))
@@ -365,6 +368,11 @@ class Reidentifier:
         if self.rotref is not None:
             res = self.rotref.match(image, mask)
             m = res.matches
+            # Keep the chosen reference's 2-D RANSAC inliers: the plate is planar, so its
+            # homography is exact, and XFeat's looser matches (a few px off) would otherwise
+            # pass the 2 cm 3-D threshold and tilt the pose.
+            if self.use_2d_inliers and res.inliers.sum() >= 3:
+                m = m.subset(res.inliers)
         else:
             m = self.base.match_features(self.ref_features, self.base.detect(image, mask))
         return m.idx0, m.kpts0, m.kpts1

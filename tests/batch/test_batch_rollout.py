@@ -129,9 +129,7 @@ def test_gains_are_traced_and_matter(engine, keys, low_run):
 
 
 def test_rollouts_are_key_reuse_clean(engine, keys):
-    params = jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, (4,)), make_params(**LOW)
-    )
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,)), make_params(**LOW))
     with jax.debug_key_reuse(True):
         jax.make_jaxpr(jax.vmap(engine._run_one))(keys[:4], params)
 

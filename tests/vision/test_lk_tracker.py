@@ -56,7 +56,7 @@ def test_points_that_leave_or_are_occluded_are_lost_and_stay_put():
     tex = texture(seed=6)
     h, w = tex.shape[:2]
     frames = [warp(tex, affine(0.0, (0, 0), shift=(3.0 * k, 0.0))) for k in range(12)]
-    uv0 = np.array([[w - 12.0, 100.0], [100.0, 100.0], [150.0, 60.0]], np.float32)
+    uv0 = np.array([[w - 12.0, 100.0], [40.0, 200.0], [150.0, 60.0]], np.float32)
     occluded = [f.copy() for f in frames]
     for f in occluded[6:]:
         f[40:80, 130:190] = 0  # a flat patch covers the third point from frame 6 on

@@ -294,6 +294,8 @@ def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear samples of a float32 image at (u, v) arrays of any (same) shape; borders
     replicated. -> float64 array of that shape."""
     shape = u.shape
+    if u.size == 0:
+        return np.zeros(shape, np.float32)
     # remap needs both map sides below 32767: one row per point.
     cols = int(np.prod(shape[1:])) if len(shape) > 1 else 1
     mu = np.ascontiguousarray(u, np.float32).reshape(-1, cols)

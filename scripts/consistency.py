@@ -1,0 +1,281 @@
+"""Consistency of the keypoint-level engine with the pixel-level pipeline (issue 7, item 5).
+
+Both fidelities run the same task on the same kind of world (T-shape, fovy 35°, slides ±8 cm,
+hinge ±120°, plane tilt ≤ 30°, OAK-D-like 2 % i.i.d. depth noise, T = 120 excitation steps,
+≤ 300 servo steps, paper gains) and are scored the same way: dims found = (d_t, d_r) == (2, 1),
+success = dims found and the TRUE final error ≤ 5 mm and ≤ 1°.
+
+- Pixel level: ``kpservo.pipeline.tshape_run.run_tshape`` on seeds 0..S-1 (rendered RGB-D,
+  anchored LK, SIFT goal/start matching; ~1-3 min a seed here). Rows are cached in a JSON-lines
+  file, so an interrupted run resumes and the keypoint stage can rerun alone.
+- Keypoint level: ``kpservo.batch.rollout.Engine`` with a calibrated tracker profile
+  (conf/profile/<name>.yaml) over many worlds, (a) drawn from the same distribution of plane
+  orientations and (b) with the plane fixed to each pixel seed's orientation ("same worlds":
+  the plane angles are static in EngineConfig.world, so (b) compiles one engine per seed and
+  is optional).
+
+The two agree when their rates' Wilson 95 % intervals overlap and Fisher's exact test does not
+reject equal rates (p > 0.05). Writes results/consistency.json and prints a table.
+
+    python scripts/consistency.py --stage pixel --seeds 8          # slow: run it in background
+    python scripts/consistency.py --stage keypoint --worlds 256    # uses the cached pixel rows
+    python scripts/consistency.py                                  # both
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+WORLD_KW = dict(fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
+TOL_T_M = 5e-3  # success: true final translation error, metres
+TOL_R_DEG = 1.0  # success: true final rotation error, degrees
+MAX_STEPS = 300
+
+
+# ---- pixel level -------------------------------------------------------------------------
+
+
+def pixel_row(seed: int) -> dict:
+    """One end-to-end pixel-level scene (as scripts/servo_seeds.py, without the GT baseline)."""
+    from kpservo.pipeline.estimate import PoseEstimatorConfig
+    from kpservo.pipeline.identification import IdentificationConfig
+    from kpservo.pipeline.servo import ServoConfig
+    from kpservo.pipeline.tshape_run import run_tshape
+    from kpservo.sim.tshape import TShapeConfig
+
+    world = TShapeConfig(seed=seed, depth_noise_kind="iid", **WORLD_KW)
+    est = PoseEstimatorConfig()
+    t0 = time.perf_counter()
+    try:
+        run = run_tshape(
+            world, IdentificationConfig(estimator=est, seed=seed),
+            ServoConfig(estimator=est, seed=seed), gt_baseline=False,
+        )  # fmt: skip
+    except ValueError as exc:  # identification gave up (too few keypoints, poses failed)
+        return {"seed": seed, "dims": None, "dims_correct": False, "converged": False,
+                "steps": MAX_STEPS, "final_t_mm": float("nan"), "final_r_deg": float("nan"),
+                "success": False, "error": str(exc), "wall_s": time.perf_counter() - t0}  # fmt: skip
+    dims = tuple(int(d) for d in run.ident.dims)
+    et, er = run.final_error["translation_m"], run.final_error["rotation_deg"]
+    ok = dims == (2, 1) and et <= TOL_T_M and er <= TOL_R_DEG
+    tilt, az, yaw = (math.degrees(a) for a in world.plane_angles_rad())
+    return {
+        "seed": seed,
+        "tilt_deg": tilt,
+        "azimuth_deg": az,
+        "yaw_deg": yaw,
+        "dims": list(dims),
+        "dims_correct": dims == (2, 1),
+        "converged": bool(run.servo.converged),
+        "steps": int(run.servo.steps),
+        "final_t_mm": 1e3 * et,
+        "final_r_deg": er,
+        "success": bool(ok),
+        "num_keypoints": int(run.ident.uv0.shape[0]),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def read_cache(path: Path) -> dict[int, dict]:
+    rows = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                rows[int(r["seed"])] = r
+    return rows
+
+
+def run_pixel(seeds: list[int], cache: Path) -> list[dict]:
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    done = read_cache(cache)
+    for s in seeds:
+        if s in done:
+            continue
+        row = pixel_row(s)
+        with cache.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        done[s] = row
+        print("pixel", json.dumps(row), flush=True)
+    return [done[s] for s in seeds]
+
+
+# ---- keypoint level ----------------------------------------------------------------------
+
+
+def engine_config(world_overrides: dict | None = None, *, num_keypoints: int, num_hypotheses: int):
+    """The engine set up like the pixel pipeline (reference at q = 0, start/goal within ±0.6 of
+    the ranges, T = 120, ≤ 300 steps, 5 mm / 1° success tolerances)."""
+    from kpservo.batch.rollout import EngineConfig
+    from kpservo.sim.tshape import TShapeConfig
+
+    world = TShapeConfig(**WORLD_KW, **(world_overrides or {}))
+    return EngineConfig(
+        world=world, num_keypoints=num_keypoints, num_hypotheses=num_hypotheses,
+        ident_steps=120, servo_steps=MAX_STEPS, ident_init_fraction=0.0,
+        servo_range_fraction=0.6, tol_t_m=TOL_T_M, tol_r_deg=TOL_R_DEG,
+    )  # fmt: skip
+
+
+def keypoint_rates(cfg, profile, worlds: int, seed: int) -> dict:
+    import jax
+
+    from kpservo.batch.ablation import success_mask
+    from kpservo.batch.rollout import make_engine, make_params
+
+    engine = make_engine(cfg, devices=1)
+    keys = jax.random.split(jax.random.key(seed), worlds)
+    t0 = time.perf_counter()
+    m = engine.run(keys, make_params(profile=profile))
+    ok = success_mask(m, cfg)
+    return {
+        "n": worlds,
+        "dims_correct": int(np.sum(m["dims_correct"])),
+        "success": int(np.sum(ok)),
+        "median_final_t_mm": float(1e3 * np.median(m["final_error_translation_m"])),
+        "median_final_r_deg": float(np.median(m["final_error_rotation_deg"])),
+        "median_steps": float(np.median(m["steps_to_converge"])),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+# ---- comparison --------------------------------------------------------------------------
+
+
+def compare(k1: int, n1: int, k2: int, n2: int) -> dict:
+    """Two binomial rates: Wilson 95 % intervals, their overlap, Fisher's exact p."""
+    from scipy.stats import fisher_exact
+
+    from kpservo.batch.ablation import wilson_interval
+
+    lo1, hi1 = wilson_interval(k1, n1)
+    lo2, hi2 = wilson_interval(k2, n2)
+    p = float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]])[1]) if n1 and n2 else float("nan")
+    return {
+        "pixel": {"k": k1, "n": n1, "rate": k1 / n1 if n1 else float("nan"), "ci95": [lo1, hi1]},
+        "keypoint": {"k": k2, "n": n2, "rate": k2 / n2 if n2 else float("nan"),
+                     "ci95": [lo2, hi2]},  # fmt: skip
+        "intervals_overlap": bool(lo1 <= hi2 and lo2 <= hi1),
+        "fisher_p": p,
+        "agree": bool(lo1 <= hi2 and lo2 <= hi1 and p > 0.05),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--stage", choices=["pixel", "keypoint", "all"], default="all")
+    ap.add_argument("--seeds", type=int, default=8, help="pixel-level seeds 0..S-1")
+    ap.add_argument("--worlds", type=int, default=256, help="keypoint-level worlds (drawn)")
+    ap.add_argument("--same-worlds", type=int, default=0,
+                    help="keypoint-level worlds per pixel seed with that seed's plane fixed "
+                         "(0: skip; one compile per seed)")  # fmt: skip
+    ap.add_argument("--profile", default="lk_anchored", help="conf/profile/<name>.yaml")
+    ap.add_argument("--num-keypoints", type=int, default=128)
+    ap.add_argument("--num-hypotheses", type=int, default=128)
+    ap.add_argument("--key", type=int, default=7, help="seed of the keypoint-level worlds")
+    ap.add_argument("--cache", type=Path, default=ROOT / "outputs/consistency/pixel_rows.jsonl")
+    ap.add_argument("--out", type=Path, default=ROOT / "results/consistency.json")
+    args = ap.parse_args()
+
+    seeds = list(range(args.seeds))
+    if args.stage in ("pixel", "all"):
+        run_pixel(seeds, args.cache)
+        if args.stage == "pixel":
+            return
+    cached = read_cache(args.cache)
+    pixel = [cached[s] for s in seeds if s in cached]
+    if len(pixel) < len(seeds):
+        print(f"note: {len(seeds) - len(pixel)} pixel seeds not run yet; using {len(pixel)}")
+
+    from kpservo.batch.ablation import enable_compilation_cache, load_profile
+
+    enable_compilation_cache()
+    profile, profile_path = load_profile(args.profile)
+    cfg = engine_config(num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses)
+    drawn = keypoint_rates(cfg, profile, args.worlds, args.key)
+    same = []
+    if args.same_worlds > 0:
+        from kpservo.sim.tshape import TShapeConfig
+
+        for r in pixel:
+            tilt, az, yaw = (
+                math.degrees(a)
+                for a in TShapeConfig(seed=r["seed"], **WORLD_KW).plane_angles_rad()
+            )
+            c = engine_config(
+                {"tilt_deg": tilt, "azimuth_deg": az, "yaw_deg": yaw},
+                num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses,
+            )  # fmt: skip
+            same.append({"seed": r["seed"], **keypoint_rates(c, profile, args.same_worlds, 11)})
+    n_pix = len(pixel)
+    k_dims = sum(bool(r["dims_correct"]) for r in pixel)
+    k_succ = sum(bool(r["success"]) for r in pixel)
+    result = {
+        "what": "keypoint-level engine vs pixel-level pipeline, same task and scoring",
+        "command": "python " + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "date": datetime.date.today().isoformat(),
+        "profile": args.profile,
+        "profile_file": str(profile_path.relative_to(ROOT)),
+        "engine": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "world"},
+        "world": WORLD_KW | {"max_tilt_deg": 30.0, "depth_sigma_rel": 0.02},
+        "success_tolerance": {"translation_m": TOL_T_M, "rotation_deg": TOL_R_DEG},
+        "dims_correct": compare(k_dims, n_pix, drawn["dims_correct"], drawn["n"]),
+        "success": compare(k_succ, n_pix, drawn["success"], drawn["n"]),
+        "pixel": {
+            "n": n_pix,
+            "median_final_t_mm": float(np.nanmedian([r["final_t_mm"] for r in pixel])),
+            "median_final_r_deg": float(np.nanmedian([r["final_r_deg"] for r in pixel])),
+            "median_steps": float(np.median([r["steps"] for r in pixel])),
+            "rows": pixel,
+        },
+        "keypoint": drawn,
+        "keypoint_same_worlds": same,
+        "machine": {"processor": platform.processor(), "machine": platform.machine()},
+    }
+    if same:
+        ks = sum(r["success"] for r in same)
+        ns = sum(r["n"] for r in same)
+        kd = sum(r["dims_correct"] for r in same)
+        result["dims_correct_same_worlds"] = compare(k_dims, n_pix, kd, ns)
+        result["success_same_worlds"] = compare(k_succ, n_pix, ks, ns)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2, default=float))
+    print(format_table(result))
+
+
+def format_table(r: dict) -> str:
+    def fmt(c):
+        lo, hi = c["ci95"]
+        return f"{c['k']}/{c['n']} = {c['rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    lines = [
+        f"| metric | pixel level | keypoint level ({r['profile']}) | Fisher p | agree |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name in ("dims_correct", "success", "dims_correct_same_worlds", "success_same_worlds"):
+        if name in r:
+            c = r[name]
+            lines.append(
+                f"| {name} | {fmt(c['pixel'])} | {fmt(c['keypoint'])} | {c['fisher_p']:.2f} | "
+                f"{'yes' if c['agree'] else 'NO'} |"
+            )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,508 @@
+"""Run the Sphero RVR+ under the OAK-D (or their MuJoCo twin): record, identify, servo.
+
+    python scripts/rvr_run.py record-translation --robot rvr --camera oakd --port /dev/ttyS0
+    python scripts/rvr_run.py record-rotation    --robot sim --camera sim
+    python scripts/rvr_run.py identify --camera replay:runs/rvr/record-rotation-.../recording
+    python scripts/rvr_run.py identify --robot sim --camera sim --kind translation   # live
+    python scripts/rvr_run.py servo --ident runs/rvr/identify-.../identification.npz --goal 0.2
+    python scripts/rvr_run.py servo --ident ROT.npz --goal 90 --relative             # degrees
+
+Modes (paper Section III-B):
+  record-translation  straight at constant v for T = 16 steps (--steps, --speed)
+  record-rotation     turn in place at constant ω, slightly more than one turn over T = 36
+  identify            discover the active DoF from a recording (--camera replay:PATH) or live
+                      (records first); writes identification.npz + identification.json
+  servo               1-DoF PD on the scalar configuration through the fitted M: drive to
+                      --goal metres along the translation axis, or turn to --goal degrees about
+                      the rotation axis (of the identification's reference pose; --relative:
+                      from the start)
+
+Every run writes OUT/<mode>-<time>/ with recording/ (kpservo.hardware.recording: frames,
+commands, manifest; crash-safe) and result.json. Safety: velocity caps, a maximum duration and,
+on the twin, a workspace check (the robot must stay in view) in front of the robot's own limits
+and watchdog; an e-stop ('q', space or Ctrl-C) stops the robot and closes the recording.
+Defaults of the devices and limits: conf/hardware/*.yaml.
+
+Exit status: 0 done (servo: converged), 1 servo did not converge, 2 bad arguments,
+3 stopped by the e-stop or a safety limit, 4 device or recording error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import json
+import math
+import os
+import sys
+import warnings
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run from a checkout
+
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE, EXIT_STOPPED, EXIT_DEVICE = 0, 1, 2, 3, 4
+MODES = ("record-translation", "record-rotation", "identify", "servo")
+
+
+class UsageError(ValueError):
+    """A bad combination of arguments (exit status 2)."""
+
+
+def _load_yaml(name: str) -> dict:
+    import yaml
+
+    path = REPO / "conf" / "hardware" / f"{name}.yaml"
+    if not path.is_file():
+        raise UsageError(f"missing default config {path}")
+    return yaml.safe_load(path.read_text()) or {}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("mode", choices=MODES)
+    p.add_argument("--robot", choices=("rvr", "sim"), default="sim")
+    p.add_argument("--camera", default="sim", help="oakd | sim | replay:PATH")
+    p.add_argument("--port", default=None, help="RVR serial device (conf/hardware/rvr.yaml)")
+    p.add_argument("--fps", type=float, default=None, help="camera rate; control dt = 1/fps")
+    p.add_argument("--out", type=Path, default=Path("runs/rvr"), help="output root folder")
+    p.add_argument("--name", default=None, help="run folder name (default: MODE-TIME)")
+    p.add_argument("--kind", choices=("translation", "rotation"), default=None,
+                   help="identify live: which sequence to record first")  # fmt: skip
+    p.add_argument("--steps", type=int, default=None, help="T (default 16 / 36)")
+    p.add_argument("--speed", type=float, default=0.3, help="translation speed, m/s")
+    p.add_argument("--turns", type=float, default=1.05, help="rotation: turns over T")
+    p.add_argument("--reverse", action="store_true", help="drive backwards / turn clockwise")
+    p.add_argument("--ident", type=Path, default=None, help="servo: identification.npz")
+    p.add_argument("--goal", type=float, default=None, help="servo goal: metres or degrees")
+    p.add_argument("--relative", action="store_true", help="servo goal relative to the start")
+    p.add_argument("--max-steps", type=int, default=200, help="servo step limit")
+    p.add_argument("--matcher", default="sift", help="servo acquisition matcher")
+    p.add_argument("--max-linear", type=float, default=None, help="cap on |v|, m/s")
+    p.add_argument("--max-angular", type=float, default=None, help="cap on |ω|, rad/s")
+    p.add_argument("--max-duration", type=float, default=None, help="run time limit, s")
+    p.add_argument("--sim-start", default=None, help="twin start pose 'x,y,deg' (metres)")
+    p.add_argument("--sim-size", default=None, help="twin image size 'WxH' (default 640x400)")
+    p.add_argument("--seed", type=int, default=None, help="twin seed (textures, noise)")
+    p.add_argument("--no-estop-key", action="store_true", help="do not read stdin for e-stop")
+    p.add_argument("--fast-recording", action="store_true",
+                   help="no fsync (throw-away recordings, e.g. tests)")  # fmt: skip
+    args = p.parse_args(argv)
+    if args.steps is not None and args.steps < 3:
+        p.error("--steps must be >= 3")
+    return args
+
+
+def _parse_pose(text: str) -> list[float]:
+    try:
+        x, y, deg = (float(v) for v in text.split(","))
+    except ValueError as e:
+        raise UsageError(f"--sim-start must be 'x,y,deg', got {text!r}") from e
+    return [x, y, math.radians(deg)]
+
+
+def check_args(a: argparse.Namespace) -> None:
+    """Refuse combinations that make no sense, with the reason (exit status 2)."""
+    replay = a.camera.startswith("replay:")
+    if a.camera not in ("oakd", "sim") and not replay:
+        raise UsageError(f"--camera must be oakd, sim or replay:PATH, got {a.camera!r}")
+    if replay and not a.camera[len("replay:") :]:
+        raise UsageError("--camera replay:PATH needs a recording folder")
+    if a.camera == "sim" and a.robot != "sim":
+        raise UsageError("--camera sim renders the twin: it needs --robot sim")
+    if a.camera == "oakd" and a.robot == "sim":
+        raise UsageError("--robot sim drives the twin, which no OAK-D sees; use --camera sim")
+    if a.mode.startswith("record") and replay:
+        raise UsageError(f"{a.mode} needs a live camera, not a replay")
+    if a.mode == "servo":
+        if replay:
+            raise UsageError("servo needs a live camera: a replay does not respond to commands")
+        if a.ident is None or a.goal is None:
+            raise UsageError("servo needs --ident PATH and --goal VALUE")
+        if not a.ident.is_file():
+            raise UsageError(f"--ident {a.ident}: no such file")
+    if a.mode == "identify" and not replay and a.kind is None:
+        raise UsageError("identify live needs --kind translation|rotation (or --camera replay:)")
+    if a.fps is not None and not a.fps > 0:
+        raise UsageError(f"--fps must be positive, got {a.fps}")
+    if a.sim_start is not None:
+        _parse_pose(a.sim_start)
+
+
+def run_folder(a: argparse.Namespace) -> Path:
+    name = a.name or f"{a.mode}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    path = a.out / name
+    n = 1
+    while path.exists():
+        path = a.out / f"{name}-{n}"
+        n += 1
+    path.mkdir(parents=True)
+    return path
+
+
+# ---- devices -------------------------------------------------------------------------------
+
+
+class Devices:
+    """Opens the camera and robot the arguments name; closes both (robot stopped first)."""
+
+    def __init__(self, a: argparse.Namespace) -> None:
+        self.a = a
+        self.twin = None
+        self.camera = None
+        self.robot = None
+        self.dt = 0.1
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> Devices:
+        a = self.a
+        try:
+            if a.robot == "sim" or a.camera == "sim":
+                self._open_twin()
+            if a.camera == "oakd":
+                from kpservo.hardware.oakd import OakDCamera
+
+                c = _load_yaml("oakd")
+                fps = a.fps or float(c["fps"])
+                self.camera = self._stack.enter_context(
+                    OakDCamera(int(c["width"]), int(c["height"]), fps, preset=c["preset"],
+                               timeout_s=float(c["timeout_s"]),
+                               ir_projector=float(c["ir_projector"]))  # fmt: skip
+                )
+                self.dt = 1.0 / fps
+            elif a.camera.startswith("replay:"):
+                from kpservo.hardware.replay import ReplaySource
+
+                self.camera = ReplaySource(a.camera[len("replay:") :])
+                self.dt = float(self.camera.manifest.get("meta", {}).get("dt_s", 0.1))
+            drives = not (a.mode == "identify" and a.camera.startswith("replay:"))
+            if a.robot == "rvr" and drives:  # opened last: never woken when the camera fails
+                from kpservo.hardware.rvr import RVRDriver
+
+                c = _load_yaml("rvr")
+                self.robot = RVRDriver(
+                    a.port or c["port"], baud=int(c["baud"]),
+                    max_linear_m_s=float(c["max_linear_m_s"]),
+                    max_angular_rad_s=float(c["max_angular_rad_s"]),
+                    watchdog_timeout_s=float(c["watchdog_timeout_s"]),
+                    response_timeout_s=float(c["response_timeout_s"]),
+                    wake_settle_s=float(c["wake_settle_s"]), drive_mode=c["drive_mode"],
+                )  # fmt: skip
+                self._stack.enter_context(self.robot)
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def _open_twin(self) -> None:
+        import dataclasses
+
+        from kpservo.sim.rvr import RVRTwin, RVRTwinConfig
+
+        a = self.a
+        c = _load_yaml("sim")
+        kw = {k: c[k] for k in ("seed", "width", "height", "velocity_noise_rel",
+                                "track_asymmetry", "slip")}  # fmt: skip
+        if a.sim_size:
+            try:
+                kw["width"], kw["height"] = (int(v) for v in a.sim_size.lower().split("x"))
+            except ValueError as e:
+                raise UsageError(f"--sim-size must be 'WxH', got {a.sim_size!r}") from e
+        if a.seed is not None:
+            kw["seed"] = a.seed
+        fps = a.fps or 10.0
+        cfg = dataclasses.replace(RVRTwinConfig(), dt_s=1.0 / fps, **kw)
+        self.twin = self._stack.enter_context(RVRTwin(cfg))
+        self.workspace_margin_px = float(c.get("workspace_margin_px", 4))
+        if a.camera == "sim":
+            self.camera = self.twin
+        if a.robot == "sim":
+            self.robot = self.twin
+        self.dt = cfg.dt_s
+
+    def workspace(self):
+        """() -> reason string when the twin's robot has left the camera view, else None."""
+        if self.twin is None:
+            return None
+        twin = self.twin
+
+        def check():
+            if not twin.in_view(self.workspace_margin_px):
+                x, y, th = twin.pose_2d
+                return f"the robot left the camera view at x={x:.3f} m, y={y:.3f} m"
+            return None
+
+        return check
+
+    def __exit__(self, *exc) -> None:
+        self._stack.close()
+
+
+def safe_actuator(a, dev: Devices, estop):
+    from kpservo.pipeline.rvr import SafeActuator
+
+    c = _load_yaml("limits")
+    twin = dev.twin
+    return SafeActuator(
+        dev.robot,
+        max_linear_m_s=a.max_linear or float(c["max_linear_m_s"]),
+        max_angular_rad_s=a.max_angular or float(c["max_angular_rad_s"]),
+        max_duration_s=a.max_duration or float(c["max_duration_s"]),
+        workspace=dev.workspace(),
+        estop=estop,
+        # The twin's clock is simulated: limit simulated time, not wall time.
+        clock=(lambda: twin.time) if twin is not None and dev.robot is twin else None,
+    )
+
+
+@contextlib.contextmanager
+def estop_listener(a, estop):
+    """Read stdin for the e-stop key (cbreak mode on a terminal, restored on exit)."""
+    if a.no_estop_key or sys.stdin is None or sys.stdin.closed:
+        yield
+        return
+    restore = None
+    if sys.stdin.isatty():
+        import termios
+        import tty
+
+        fd = sys.stdin.fileno()
+        old = termios.tcgetattr(fd)
+        tty.setcbreak(fd)
+
+        def restore():
+            termios.tcsetattr(fd, termios.TCSADRAIN, old)
+
+        print("e-stop: press 'q' or space", file=sys.stderr)
+    estop.listen(sys.stdin)
+    try:
+        yield
+    finally:
+        if restore is not None:
+            restore()
+
+
+# ---- modes ---------------------------------------------------------------------------------
+
+
+def _sim_pose(dev: Devices, a) -> list[float] | None:
+    if dev.twin is None:
+        return None
+    return [float(v) for v in dev.twin.pose_2d]
+
+
+def _start_twin(dev: Devices, a, default: list[float]) -> None:
+    if dev.twin is not None:
+        import numpy as np
+
+        pose = _parse_pose(a.sim_start) if a.sim_start else default
+        dev.twin.reset(pose_2d=np.asarray(pose, np.float64), seed=a.seed or 0)
+
+
+def do_record(a, dev: Devices, run: Path, kind: str, estop) -> dict:
+    import numpy as np
+
+    from kpservo.pipeline.rvr import ExcitationConfig, record_sequence
+
+    exc = ExcitationConfig(kind=kind, steps=a.steps, linear_m_s=a.speed, turns=a.turns,
+                           dt_s=dev.dt, reverse=a.reverse)  # fmt: skip
+    u = exc.commands()
+    if kind == "translation":
+        half = 0.5 * exc.num_steps * dev.dt * a.speed * (-1 if a.reverse else 1)
+        _start_twin(dev, a, [-half, 0.0, 0.0])
+    else:
+        _start_twin(dev, a, [0.0, 0.0, 0.0])
+    act = safe_actuator(a, dev, estop)
+    twin = dev.twin
+    meta = {"kind": kind, "mode": a.mode, "robot": a.robot, "camera": a.camera,
+            "command": u[0].tolist(), "steps": exc.num_steps,
+            "sim_start_pose_2d": _sim_pose(dev, a)}  # fmt: skip
+    after = (lambda k: {"pose_2d": twin.pose_2d.tolist()}) if twin is not None else None
+    frames = record_sequence(dev.camera, act, u, dev.dt, run / "recording", meta=meta,
+                             after_frame=after, fsync=not a.fast_recording)  # fmt: skip
+    out = {"kind": kind, "frames": len(frames), "commands": u.tolist()[:1], "dt_s": dev.dt,
+           "recording": str(run / "recording")}  # fmt: skip
+    if twin is not None:
+        out["sim_final_pose_2d"] = [float(v) for v in twin.pose_2d]
+        out["sim_start_pose_2d"] = meta["sim_start_pose_2d"]
+        out["sim_travel_m"] = float(np.hypot(*(twin.pose_2d[:2] - np.asarray(
+            meta["sim_start_pose_2d"][:2]))))  # fmt: skip
+    return out
+
+
+def do_identify(a, dev: Devices, run: Path, estop) -> dict:
+    import numpy as np
+
+    from kpservo.pipeline.rvr import AxisModel, identify_rvr, load_sequence
+
+    if a.camera.startswith("replay:"):
+        src = Path(a.camera[len("replay:") :])
+        frames, commands, meta = load_sequence(src)
+        dt = float(meta.get("dt_s", dev.dt))
+        source = {"recording": str(src)}
+    else:
+        rec = do_record(a, dev, run, a.kind, estop)
+        frames, commands, meta = load_sequence(run / "recording")
+        dt = dev.dt
+        source = {"recording": rec["recording"]}
+    ident = identify_rvr(frames, commands, dt)
+    path = ident.save(run / "identification.npz")
+    space = ident.space
+    sv_t = np.asarray(space.singular_values_t, float)
+    sv_r = np.asarray(space.singular_values_r, float)
+    summary = {
+        **source,
+        "identification": str(path),
+        "kind": ident.fit["kind"],
+        "dims": {"d_t": space.d_t, "d_r": space.d_r},
+        "sigma_ratio_t": float(sv_t[0] / max(sv_t[1], 1e-30)),
+        "sigma_ratio_r": float(sv_r[0] / max(sv_r[1], 1e-30)),
+        "singular_values_t_m": sv_t.tolist(),
+        "singular_values_r_rad": sv_r.tolist(),
+        "M": np.asarray(ident.M).tolist(),
+        "fit": ident.fit,
+        "dt_s": dt,
+        # The twin's pose at I_0 (when the recording is the twin's): servo truth needs it.
+        "sim_reference_pose_2d": (meta.get("per_frame") or [{}])[0].get("pose_2d"),
+    }
+    try:
+        summary["axis"] = AxisModel.from_identification(ident).to_dict()
+    except ValueError as e:
+        summary["axis_error"] = str(e)
+    (run / "identification.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def do_servo(a, dev: Devices, run: Path, estop) -> dict:
+    import numpy as np
+
+    from kpservo.hardware.recording import Recorder, RecordingActuator, RecordingSource
+    from kpservo.pipeline.identification import Identification
+    from kpservo.pipeline.rvr import AxisServo, AxisServoConfig, TrackingConfig
+
+    ident = Identification.load(a.ident)
+    side = a.ident.with_suffix(".json")
+    info = json.loads(side.read_text()) if side.is_file() else {}
+    ref_pose = info.get("sim_reference_pose_2d")
+    _start_twin(dev, a, list(ref_pose) if ref_pose else [0.0, 0.0, 0.0])
+    c = _load_yaml("limits")
+    cfg = AxisServoConfig(
+        tracking=TrackingConfig(matcher=a.matcher),
+        max_linear_m_s=min(a.max_linear or float(c["max_linear_m_s"]), 0.4),
+        max_angular_rad_s=min(a.max_angular or float(c["max_angular_rad_s"]), 1.5),
+        max_steps=a.max_steps,
+    )
+    servo = AxisServo(ident, cfg)
+    dof = servo.axis.dof
+    goal = float(a.goal) if dof == "translation" else math.radians(a.goal)
+    twin = dev.twin
+    truth = None
+    if twin is not None and ref_pose is not None:
+        import jax.numpy as jnp
+
+        keep = twin.pose_2d
+        twin.set_pose_2d(np.asarray(ref_pose))
+        T_ref = twin.body_pose_cam()
+        twin.set_pose_2d(keep)
+
+        def truth():
+            D = twin.relative_pose(twin.body_pose_cam(), T_ref)
+            q = np.asarray(ident.space.to_config(jnp.asarray(D.R, jnp.float32),
+                                                 jnp.asarray(D.t, jnp.float32)))  # fmt: skip
+            return {"s": float(q[servo.axis.slot])}
+
+    rec = Recorder(run / "recording", dev.camera.intrinsics, fsync=not a.fast_recording,
+                   meta={"mode": "servo", "robot": a.robot, "camera": a.camera, "dof": dof,
+                         "goal": goal, "relative": a.relative, "ident": str(a.ident),
+                         "sim_start_pose_2d": _sim_pose(dev, a)})  # fmt: skip
+    act = RecordingActuator(safe_actuator(a, dev, estop), rec)
+    src = RecordingSource(dev.camera, rec)
+    ended = None
+    try:
+        res = servo.run(src, act, goal, relative=a.relative, truth=truth)
+    except BaseException as e:
+        ended = type(e).__name__
+        raise
+    finally:
+        rec.close(**({"ended_by": ended} if ended else {}))
+    unit = (lambda x: x) if dof == "translation" else math.degrees
+    out = {
+        "dof": dof,
+        "status": res.status,
+        "converged": res.converged,
+        "steps": res.steps,
+        "unit": "m" if dof == "translation" else "deg",
+        "start": unit(res.s_start),
+        "goal": unit(res.s_goal),
+        "final_estimate": unit(float(res.log["s"][-1])) if len(res.log["s"]) else None,
+        "median_step_compute_s": float(np.median(res.log["step_s"])) if len(res.log["s"]) else None,
+        "recording": str(run / "recording"),
+    }
+    if truth is not None:
+        s_true = truth()["s"]
+        err = s_true - res.s_goal
+        if dof == "rotation":
+            from kpservo.pipeline.rvr import wrap_angle
+
+            err = float(wrap_angle(err))
+        out["true_final"] = unit(s_true)
+        out["true_error"] = unit(err)
+        out["sim_final_pose_2d"] = [float(v) for v in twin.pose_2d]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    try:
+        check_args(a)
+    except UsageError as e:
+        print(f"rvr_run: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from kpservo.hardware.oakd import OakDError
+    from kpservo.hardware.replay import RecordingError
+    from kpservo.hardware.rvr import RVRError
+    from kpservo.pipeline.rvr import EStop, SafetyStop
+
+    warnings.simplefilter("default", RuntimeWarning)
+    run = run_folder(a)
+    estop = EStop()
+    result: dict = {"mode": a.mode, "robot": a.robot, "camera": a.camera, "run": str(run)}
+    code = EXIT_OK
+    try:
+        with estop_listener(a, estop), Devices(a) as dev:
+            if a.mode.startswith("record"):
+                result.update(do_record(a, dev, run, a.mode.split("-")[1], estop))
+            elif a.mode == "identify":
+                result.update(do_identify(a, dev, run, estop))
+            else:
+                result.update(do_servo(a, dev, run, estop))
+                code = EXIT_OK if result["converged"] else EXIT_NOT_CONVERGED
+    except SafetyStop as e:
+        result.update(status="stopped", reason=e.reason)
+        code = EXIT_STOPPED
+    except KeyboardInterrupt:
+        result.update(status="stopped", reason="Ctrl-C")
+        code = EXIT_STOPPED
+    except (OakDError, RVRError, RecordingError, FileNotFoundError) as e:
+        result.update(status="error", reason=f"{type(e).__name__}: {e}")
+        code = EXIT_DEVICE
+    except UsageError as e:
+        result.update(status="error", reason=str(e))
+        code = EXIT_USAGE
+    except ValueError as e:  # identification found too little (no motion, no texture, ...)
+        result.update(status="error", reason=f"{type(e).__name__}: {e}")
+        code = EXIT_DEVICE
+    result.setdefault("status", "done")
+    result["exit_code"] = code
+    (run / "result.json").write_text(json.dumps(result, indent=1, default=str))
+    stream = sys.stdout if code in (EXIT_OK, EXIT_NOT_CONVERGED) else sys.stderr
+    print(json.dumps(result, default=str), file=stream)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
