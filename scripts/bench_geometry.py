@@ -373,11 +373,12 @@ def bench_refine(args, out):
         ku = jax.jit(jax.vmap(lambda P, Q: kabsch_umeyama(P, Q).pose))(P, Q)
         gn = jax.jit(
             jax.vmap(
-                lambda P, Q, p0: refine_pose_ray_aware(
-                    P, Q, jnp.ones(P.shape[0], bool), p0, noise, iterations=5
-                )
+                lambda P, Q, p0, noise: refine_pose_ray_aware(
+                    P, Q, jnp.ones(P.shape[0], bool), p0, noise
+                ),
+                in_axes=(0, 0, 0, None),
             )
-        )(P, Q, ku)
+        )(P, Q, ku, noise)
         key = f"tilt{tilt:g}_depth{dr * 100:g}pct"
         rows[key] = {}
         for name, pose in (("ku", ku), ("ray_gn", gn)):

@@ -166,8 +166,12 @@ def compare(k1: int, n1: int, k2: int, n2: int) -> dict:
     p = float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]])[1]) if n1 and n2 else float("nan")
     return {
         "pixel": {"k": k1, "n": n1, "rate": k1 / n1 if n1 else float("nan"), "ci95": [lo1, hi1]},
-        "keypoint": {"k": k2, "n": n2, "rate": k2 / n2 if n2 else float("nan"),
-                     "ci95": [lo2, hi2]},  # fmt: skip
+        "keypoint": {
+            "k": k2,
+            "n": n2,
+            "rate": k2 / n2 if n2 else float("nan"),
+            "ci95": [lo2, hi2],
+        },  # fmt: skip
         "intervals_overlap": bool(lo1 <= hi2 and lo2 <= hi1),
         "fisher_p": p,
         "agree": bool(lo1 <= hi2 and lo2 <= hi1 and p > 0.05),
@@ -214,8 +218,7 @@ def main() -> None:
 
         for r in pixel:
             tilt, az, yaw = (
-                math.degrees(a)
-                for a in TShapeConfig(seed=r["seed"], **WORLD_KW).plane_angles_rad()
+                math.degrees(a) for a in TShapeConfig(seed=r["seed"], **WORLD_KW).plane_angles_rad()
             )
             c = engine_config(
                 {"tilt_deg": tilt, "azimuth_deg": az, "yaw_deg": yaw},

@@ -13,9 +13,9 @@ Modes (paper Section III-B):
   identify            discover the active DoF from a recording (--camera replay:PATH) or live
                       (records first); writes identification.npz + identification.json
   servo               1-DoF PD on the scalar configuration through the fitted M: drive to
-                      --goal metres along the translation axis, or turn to --goal degrees about
-                      the rotation axis (of the identification's reference pose; --relative:
-                      from the start)
+                      --goal metres along the translation axis (positive forward), or turn to
+                      --goal degrees about the rotation axis (positive counter-clockwise), from
+                      the identification's reference pose (--relative: from the start)
 
 Every run writes OUT/<mode>-<time>/ with recording/ (kpservo.hardware.recording: frames,
 commands, manifest; crash-safe) and result.json. Safety: velocity caps, a maximum duration and,
@@ -168,9 +168,14 @@ class Devices:
                 c = _load_yaml("oakd")
                 fps = a.fps or float(c["fps"])
                 self.camera = self._stack.enter_context(
-                    OakDCamera(int(c["width"]), int(c["height"]), fps, preset=c["preset"],
-                               timeout_s=float(c["timeout_s"]),
-                               ir_projector=float(c["ir_projector"]))  # fmt: skip
+                    OakDCamera(
+                        int(c["width"]),
+                        int(c["height"]),
+                        fps,
+                        preset=c["preset"],
+                        timeout_s=float(c["timeout_s"]),
+                        ir_projector=float(c["ir_projector"]),
+                    )  # fmt: skip
                 )
                 self.dt = 1.0 / fps
             elif a.camera.startswith("replay:"):
@@ -412,7 +417,7 @@ def do_servo(a, dev: Devices, run: Path, estop) -> dict:
             D = twin.relative_pose(twin.body_pose_cam(), T_ref)
             q = np.asarray(ident.space.to_config(jnp.asarray(D.R, jnp.float32),
                                                  jnp.asarray(D.t, jnp.float32)))  # fmt: skip
-            return {"s": float(q[servo.axis.slot])}
+            return {"s": float(np.sign(servo.axis.gain) * q[servo.axis.slot])}
 
     rec = Recorder(run / "recording", dev.camera.intrinsics, fsync=not a.fast_recording,
                    meta={"mode": "servo", "robot": a.robot, "camera": a.camera, "dof": dof,

@@ -51,8 +51,15 @@ def main() -> None:
         )  # fmt: skip
         est = PoseEstimatorConfig(refine=args.refine)
         t0 = time.perf_counter()
-        run = run_tshape(world, IdentificationConfig(estimator=est, seed=seed),
-                         ServoConfig(estimator=est, seed=seed))  # fmt: skip
+        try:
+            run = run_tshape(world, IdentificationConfig(estimator=est, seed=seed),
+                             ServoConfig(estimator=est, seed=seed))  # fmt: skip
+        except (ValueError, RuntimeError) as exc:  # a failed scene is a failed row, not a crash
+            row = {"seed": seed, "error": f"{type(exc).__name__}: {exc}", "success": False,
+                   "dims_correct": False, "wall_s": time.perf_counter() - t0}  # fmt: skip
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            continue
         dims = run.ident.dims
         ok = (
             run.servo.converged
@@ -79,7 +86,8 @@ def main() -> None:
         print(json.dumps(row), flush=True)
 
     def med(k):
-        return float(np.median([r[k] for r in rows]))
+        vals = [r[k] for r in rows if k in r]
+        return float(np.median(vals)) if vals else float("nan")
 
     summary = {
         "noise": args.noise,

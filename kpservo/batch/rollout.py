@@ -77,7 +77,8 @@ class EngineConfig:
     servo_steps: int = 300  # control steps of the servo rollout
     ident_init_fraction: float = 0.25  # reference pose q0 drawn within this fraction of ranges
     # Start and goal joint positions are drawn within this fraction of the joint ranges; with
-    # the reference within 0.25 the relative rotation stays below 150°, clear of log's cut at π.
+    # the reference within 0.25 (hinge ±150°) they stay within 113° of it, clear of log's cut
+    # at π, where the rotation chart q_r = axes_rᵀ log R would jump.
     servo_range_fraction: float = 0.5
     tol_t_m: float = 5e-3  # convergence tolerance on the TRUE body translation error, metres
     tol_r_deg: float = 1.0  # convergence tolerance on the TRUE rotation error, degrees
@@ -481,20 +482,20 @@ class Engine:
         q0 = state.data.qpos
         u_seq = explore_jax(k_explore, self.joint_range, q0, self.explore_config)  # (T, 3)
 
-        def body(carry, xs):
-            state, obs_state = carry
-            u, k = xs
-            k_o, k_r = jax.random.split(k)
+        def body(carry, u):
+            # The loop key rides in the carry and is split every step (keys as scan xs trip
+            # jax.debug_key_reuse under vmap, a false positive of the checker).
+            state, obs_state, k = carry
+            k, k_o, k_r = jax.random.split(k, 3)
             state = self.world.step(state, u)
             P_k, valid_k, obs_state = self.observer(
                 k_o, params.profile, self.world.body_pose_cam(state), pts, obs_state
             )
             res = self._ransac(k_r, P0, P_k, valid0 & valid_k, params.ransac_threshold_m)
             out = (res.pose.R, res.pose.t, res.ok, res.num_inliers)
-            return (state, obs_state), out
+            return (state, obs_state, k), out
 
-        step_keys = jax.random.split(k_loop, cfg.ident_steps)
-        _, (R_k, t_k, ok_k, inl_k) = jax.lax.scan(body, (state, obs_state), (u_seq, step_keys))
+        _, (R_k, t_k, ok_k, inl_k) = jax.lax.scan(body, (state, obs_state, k_loop), u_seq)
         # Frame 0 is the reference itself: identity, exactly.
         R_all = jnp.concatenate([jnp.eye(3, dtype=R_k.dtype)[None], R_k])
         t_all = jnp.concatenate([jnp.zeros((1, 3), t_k.dtype), t_k])

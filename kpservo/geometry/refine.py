@@ -6,16 +6,23 @@ Plain Kabsch–Umeyama weighs all three axes alike, so on a tilted plane the ray
 in-plane motion (rotation about the plane normal). Here each residual e_i = q_i − (R p_i + t)
 gets the covariance
 
-    Σ_i = Σ_Q,i + R Σ_P,i Rᵀ,   Σ_X = σ_∥² d dᵀ + σ_⊥² (I − d dᵀ)
+    Σ_i(R) = Σ_Q,i + R Σ_P,i Rᵀ,   Σ_X = σ_∥² d dᵀ + σ_⊥² (I − d dᵀ)
 
 (d the unit ray of the point, σ_∥ = c·‖x‖ because δrange = δz·‖x‖/z, σ_⊥ = σ_px·z / f), and a
-fixed number of Gauss–Newton steps minimise Σ e_iᵀ Σ_i⁻¹ e_i (Σ_i re-evaluated at each step:
-iteratively reweighted). Start from the Kabsch (or RANSAC) pose; keep plain KU as the baseline.
+fixed number of Gauss–Newton (Levenberg–Marquardt) steps minimise Σ ‖L_i(R)⁻¹ e_i‖², with
+L_i L_iᵀ = Σ_i(R) (closed-form 3×3 Cholesky), differentiating THROUGH L_i(R). Why not plain
+iteratively reweighted LS (Σ_i frozen per step): with 40:1 anisotropy a 0.4° error in R turns
+the 2 cm ray noise of P by ~0.14 mm, a third of σ_⊥, so the frozen-Σ fixed point stays far
+from the minimum. Measured on the tilted plane (30°, 2 %, 0.3 px, 150 points): frozen-Σ IRLS
+left the rotation about the normal at KU's level (0.42° median), the full cost gave ~0.05°
+(scripts/bench_geometry.py, section refine).
 
-Update on the left: R ← exp(δω) R, t ← t + δν, so ∂e/∂[δω; δν] = [[R p]×, −I].
-(The weighting is the anisotropic "generalised Procrustes" of e.g. L. Maier-Hein et al.,
-"Convergent iterative closest-point algorithm to accommodate anisotropic and inhomogenous
-localization error", IEEE TPAMI 34(8), 2012; the Σ_Q + R Σ_P Rᵀ form is their eq. 9.)
+Update on the left about the centroid c of the predictions:
+x ↦ exp(δω)(x − c) + c + δν for x = R p + t; Jacobians by forward-mode autodiff (6 columns).
+Start from the Kabsch (or RANSAC) pose; plain KU stays the paper's baseline.
+(Anisotropic weighting of rigid registration: e.g. L. Maier-Hein et al., "Convergent iterative
+closest-point algorithm to accommodate anisotropic and inhomogenous localization error",
+IEEE TPAMI 34(8), 2012.)
 """
 
 from __future__ import annotations
@@ -71,22 +78,20 @@ def ray_covariances(
     return d, var_along, var_across
 
 
-def _inv3_sym(S: jnp.ndarray) -> jnp.ndarray:
-    """Inverse of SPD 3×3 matrices by the adjugate (branch-free, fuses). S: (..., 3, 3)."""
-    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
-    e, f, i = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
-    A = e * i - f * f
-    B = c * f - b * i
-    C = b * f - c * e
-    E = a * i - c * c
-    F = b * c - a * f
-    I = a * e - b * b
-    det = a * A + b * B + c * C
-    det = jnp.where(det > 0, det, 1.0)
-    adj = jnp.stack(
-        [jnp.stack([A, B, C], -1), jnp.stack([B, E, F], -1), jnp.stack([C, F, I], -1)], -2
-    )
-    return adj / det[..., None, None]
+def _chol_solve3(S: jnp.ndarray, e: jnp.ndarray) -> jnp.ndarray:
+    """L⁻¹ e with L L ᵀ = S (closed-form 3×3 Cholesky, branch-free). S: (N, 3, 3), e: (N, 3)."""
+    a, b, c = S[:, 0, 0], S[:, 1, 0], S[:, 2, 0]
+    d, f, g = S[:, 1, 1], S[:, 2, 1], S[:, 2, 2]
+    l11 = jnp.sqrt(a)
+    l21 = b / l11
+    l31 = c / l11
+    l22 = jnp.sqrt(d - l21 * l21)
+    l32 = (f - l21 * l31) / l22
+    l33 = jnp.sqrt(g - l31 * l31 - l32 * l32)
+    y1 = e[:, 0] / l11
+    y2 = (e[:, 1] - l21 * y1) / l22
+    y3 = (e[:, 2] - l31 * y1 - l32 * y2) / l33
+    return jnp.stack([y1, y2, y3], axis=1)
 
 
 def refine_pose_ray_aware(
@@ -96,8 +101,8 @@ def refine_pose_ray_aware(
     init: Pose,
     noise: RayNoise,
     *,
-    iterations: int = 5,
-    damping: float = 1e-6,
+    iterations: int = 8,
+    damping: float = 1e-4,
 ) -> Pose:
     """Refine ``q ≈ R p + t`` by weighted Gauss–Newton with ray-aligned covariances.
 
@@ -108,9 +113,10 @@ def refine_pose_ray_aware(
             Masked-out rows may hold NaN.
         init: starting pose (e.g. ``RansacResult.pose``).
         noise: ``RayNoise`` of both frames (same camera).
-        iterations: static number of Gauss–Newton steps.
-        damping: Levenberg term relative to the normal matrix's mean diagonal; keeps the
-            solve finite when fewer than 3 points are used (the pose then barely moves).
+        iterations: static number of Levenberg–Marquardt-guarded Gauss–Newton steps.
+        damping: initial Levenberg term relative to the normal matrix's mean diagonal (÷3.3
+            after a step that lowers the cost, ×10 after one that does not); keeps the solve
+            finite when fewer than 3 points are used (the pose then barely moves).
 
     Returns:
         The refined Pose (finite; ``init`` when nothing is usable).
@@ -134,28 +140,45 @@ def refine_pose_ray_aware(
     eye = jnp.eye(3, dtype=dtype)
     Sigma_P = cP[:, None, None] * eye + (aP - cP)[:, None, None] * dP[:, :, None] * dP[:, None, :]
     Sigma_Q = cQ[:, None, None] * eye + (aQ - cQ)[:, None, None] * dQ[:, :, None] * dQ[:, None, :]
+    sqrt_w = jnp.sqrt(w)
     w_sum = jnp.maximum(jnp.sum(w), 1e-12)
-    eye_n = jnp.broadcast_to(eye, (P.shape[0], 3, 3))
 
-    def step(_, pose):
-        R, t = pose.R, pose.t
-        X = _mm(P, R.T) + t  # predicted current points
-        e = Q - X  # (N, 3)
+    def whitened(R, t):
+        """(N, 3) residuals L(R)⁻¹ (q − R p − t), scaled by √w (zero where unused)."""
+        e = Q - (_mm(P, R.T) + t)
         Sigma = Sigma_Q + jnp.einsum("ab,nbc,dc->nad", R, Sigma_P, R, precision=_HIGHEST)
-        W = _inv3_sym(Sigma) * w[:, None, None]  # (N, 3, 3) = w Σ⁻¹
-        # Perturb about the centroid c of the predictions (better-conditioned 6×6 system):
-        # x ↦ exp(δω) (x − c) + c + δν, so ∂e/∂[δω; δν] = [[x − c]×, −I].
-        c = jnp.sum(X * w[:, None], axis=0) / w_sum
-        J = jnp.concatenate([jax.vmap(so3.hat)(X - c), -eye_n], axis=2)  # (N, 3, 6)
-        JW = jnp.einsum("nai,nab->nib", J, W, precision=_HIGHEST)  # (N, 6, 3)
-        A = jnp.einsum("nib,nbj->ij", JW, J, precision=_HIGHEST)
-        g = jnp.einsum("nib,nb->i", JW, e, precision=_HIGHEST)
-        lam = damping * jnp.trace(A) / 6.0 + 1e-30
-        delta = jnp.linalg.solve(A + lam * jnp.eye(6, dtype=dtype), -g)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        dR = so3.exp(delta[:3])
-        return Pose(_mm(dR, R), _mm(dR, t - c) + c + delta[3:])
+        return _chol_solve3(Sigma, e) * sqrt_w[:, None]
 
-    pose = jax.lax.fori_loop(0, int(iterations), step, init)
+    def perturbed(pose, c, delta):
+        dR = so3.exp(delta[:3])
+        return _mm(dR, pose.R), _mm(dR, pose.t - c) + c + delta[3:]
+
+    def step(_, carry):
+        pose, lam, cost = carry
+        c = jnp.sum((_mm(P, pose.R.T) + pose.t) * w[:, None], axis=0) / w_sum
+
+        def r_of(delta):
+            return whitened(*perturbed(pose, c, delta)).reshape(-1)
+
+        zero = jnp.zeros(6, dtype)
+        r, J = r_of(zero), jax.jacfwd(r_of)(zero)  # (3N,), (3N, 6)
+        A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
+        g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
+        scale = jnp.trace(A) / 6.0 + 1e-30
+        delta = jnp.linalg.solve(A + (lam * scale) * jnp.eye(6, dtype=dtype), -g)
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        R_new, t_new = perturbed(pose, c, delta)
+        r_new = whitened(R_new, t_new)
+        cost_new = jnp.sum(r_new * r_new)
+        # Levenberg–Marquardt: keep a step only if it lowers the cost, else damp harder.
+        better = jnp.isfinite(cost_new) & (cost_new < cost)
+        pose = Pose(jnp.where(better, R_new, pose.R), jnp.where(better, t_new, pose.t))
+        lam = jnp.where(better, lam * 0.3, lam * 10.0)
+        return pose, lam, jnp.where(better, cost_new, cost)
+
+    init = Pose(jnp.asarray(init.R, dtype), jnp.asarray(init.t, dtype))
+    r0 = whitened(init.R, init.t)
+    carry = (init, jnp.asarray(damping, dtype), jnp.sum(r0 * r0))
+    pose, _, _ = jax.lax.fori_loop(0, int(iterations), step, carry)
     finite = jnp.all(jnp.isfinite(pose.R)) & jnp.all(jnp.isfinite(pose.t))
     return Pose(jnp.where(finite, pose.R, init.R), jnp.where(finite, pose.t, init.t))

@@ -378,6 +378,8 @@ def identify_from_frames(
         translation_origin=cfg.translation_origin,
         ref_centroid=jnp.asarray(centroid),
         valid=jnp.asarray(ok),
+        # the commands let the pivot estimate project the inputs out (exact without noise)
+        inputs=jnp.asarray(commands, jnp.float32) if cfg.translation_origin == "pivot" else None,
     )
     q = np.asarray(space.to_configs(jnp.asarray(R), jnp.asarray(t)))
     qd = np.asarray(space.trim(jnp.asarray(q)))

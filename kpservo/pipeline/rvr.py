@@ -558,11 +558,17 @@ class _ScalarPD:
 
 
 def scalar_config(ident: Identification, axis: AxisModel, est: PoseEstimate) -> float:
-    """The scalar configuration s of a pose (m or rad, rotation in (−π, π])."""
+    """The scalar configuration s of a pose (m or rad, rotation in (−π, π]), signed so that a
+    positive command increases it: s = sign(gain) · q[slot] (forward / counter-clockwise, as
+    the RVR's v and ω), whatever sign the PCA gave the axis. s = 0 at I_0."""
     q = np.asarray(
-        ident.space.to_config(jnp.asarray(est.R, jnp.float32), jnp.asarray(est.t, jnp.float32))
+        _to_config(ident.space, jnp.asarray(est.R, jnp.float32), jnp.asarray(est.t, jnp.float32))
     )
-    return float(q[axis.slot])
+    return float(np.sign(axis.gain) * q[axis.slot])
+
+
+# One compiled call instead of ~20 eagerly dispatched ops (~ms on a CPU) per control step.
+_to_config = jax.jit(lambda space, R, t: space.to_config(R, t))
 
 
 class AxisServo:
@@ -599,7 +605,9 @@ class AxisServo:
         truth: Callable[[], dict] | None = None,
         on_step: Callable[[int, RGBDFrame, dict], None] | None = None,
     ) -> AxisServoResult:
-        """Servo from where the body is to ``goal`` (m or rad; ``relative`` to the start).
+        """Servo from where the body is to ``goal`` (m or rad in the signed ``s`` of
+        ``scalar_config``: 0 at I_0, positive forward / counter-clockwise; ``relative``: from
+        the start).
 
         A rotation goal is reached by the shortest turn unless ``relative`` (then exactly
         ``goal`` radians, e.g. 2π for a full turn). ``truth()`` is logged, never used.
@@ -621,7 +629,7 @@ class AxisServo:
             s_goal = s_start + float(wrap_angle(goal - s_start))
         else:
             s_goal = float(goal)
-        pd = _ScalarPD(axis.dof, axis.gain, self.ident.dt, cfg)
+        pd = _ScalarPD(axis.dof, abs(axis.gain), self.ident.dt, cfg)
         status, converged, lost, k = "max_steps", False, 0, 0
         try:
             for k in range(1, cfg.max_steps + 1):

@@ -171,9 +171,10 @@ class _Templates:
         Tx = 0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])
         Ty = 0.5 * (big[:, 2:, 1:-1] - big[:, :-2, 1:-1])
         n = uv.shape[0]
-        self.T = T.reshape(n, -1).astype(np.float32)
+        p = size * size
+        self.T = T.reshape(n, p).astype(np.float32)
         dx, dy = self.dx.reshape(-1), self.dy.reshape(-1)
-        tx, ty = Tx.reshape(n, -1), Ty.reshape(n, -1)
+        tx, ty = Tx.reshape(n, p), Ty.reshape(n, p)
         # Steepest-descent images (Baker & Matthews eq. 31 for the affine warp), (N, P, 6).
         # (Gain/bias normalisation takes the error on zero-mean patches; the weighted mean of
         # these is projected out in ``align``.)

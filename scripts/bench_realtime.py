@@ -1,0 +1,230 @@
+"""Per-step compute of the RVR+ real-time loop: LK on ~300 keypoints + RANSAC-KU + control.
+
+    python scripts/bench_realtime.py [--keypoints 300] [--frames 40] [--repeats 5]
+                                     [--out results/bench_realtime.json]
+
+Frames: 640×400 RGB-D of the MuJoCo twin turning in place (rendered once, before timing: the
+rendering is the camera's job, not the loop's). One step is what AxisServo does per frame
+after acquisition: track the keypoints into the new frame (pyramidal LK + forward–backward),
+sample depth (5×5 median) and back-project, RANSAC-KU against the reference points, map the
+pose to the configuration (jitted ``to_config``), one PD step (jitted ``pd_step``).
+
+Rows (same frames, same keypoints, measured in this run):
+  jax         the loop as shipped: JAX RANSAC-KU (PoseEstimator, 256 hypotheses, jitted)
+  numpy       baseline: the same step with a vectorised NumPy RANSAC-Kabsch (256 hypotheses)
+  cv2_affine  baseline: the same step with cv2.estimateAffine3D (RANSAC; affine, not rigid)
+Each row: warm-up pass, then the median (and p90) over repeats × frames of the step time; the
+ratio is baseline / jax. Runs unchanged on a CUDA GPU if JAX sees one (LK stays on the CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import cv2  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from kpservo.identify import discover_config_space  # noqa: E402
+from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig  # noqa: E402
+from kpservo.pipeline.rvr import AxisServoConfig, _ScalarPD, _to_config  # noqa: E402
+from kpservo.sim.rvr import RVRTwin, RVRTwinConfig  # noqa: E402
+from kpservo.vision.camera import frame_points  # noqa: E402
+from kpservo.vision.trackers import make_tracker, seed_points  # noqa: E402
+
+
+def render(n_frames: int, seed: int):
+    """Twin turning in place at ~0.9 rad/s: frames, true relative poses, body mask of frame 0."""
+    with RVRTwin(RVRTwinConfig(seed=seed)) as twin:
+        twin.reset(pose_2d=np.array([0.03, -0.02, 0.3]))
+        T0 = twin.body_pose_cam()
+        frames, rel = [twin.capture()], [twin.relative_pose(T0, T0)]
+        uv, _ = twin.project_points(twin.top_plate_corners())
+        for _ in range(n_frames - 1):
+            twin.apply(np.array([0.0, 0.9]), 0.1)
+            frames.append(twin.capture())
+            rel.append(twin.relative_pose(twin.body_pose_cam(), T0))
+    mask = np.zeros(frames[0].depth.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(uv).astype(np.int32), 1)
+    mask = cv2.erode(mask, np.ones((9, 9), np.uint8)).astype(bool)
+    return frames, rel, mask
+
+
+def numpy_ransac_kabsch(rng, P, Q, valid, num_hypotheses=256, threshold=0.02):
+    """Vectorised NumPy RANSAC-Kabsch (the baseline): 3-point samples, batched SVD Kabsch,
+    inlier count, refit on the best set. P, Q: (N, 3) -> (R, t, inliers)."""
+    idx = np.flatnonzero(valid)
+    P, Q = P[idx].astype(np.float64), Q[idx].astype(np.float64)
+    s = np.stack([rng.choice(len(idx), 3, replace=False) for _ in range(num_hypotheses)])
+    A, B = P[s], Q[s]  # (H, 3, 3)
+    ca, cb = A.mean(1, keepdims=True), B.mean(1, keepdims=True)
+    H = np.einsum("hni,hnj->hij", A - ca, B - cb)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("hji,hkj->hik", Vt, U)))
+    D = np.zeros_like(H)
+    D[:, 0, 0], D[:, 1, 1], D[:, 2, 2] = 1, 1, d
+    R = np.einsum("hji,hjk,hlk->hil", Vt, D, U)  # V D Uᵀ
+    t = cb[:, 0] - np.einsum("hij,hj->hi", R, ca[:, 0])
+    r = np.linalg.norm(np.einsum("hij,nj->hni", R, P) + t[:, None] - Q[None], axis=2)
+    best = int(np.argmax((r < threshold).sum(1)))
+    inl = r[best] < threshold
+    a, b = P[inl], Q[inl]
+    ca, cb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    dd = np.sign(np.linalg.det(Vt.T @ U.T))
+    Rb = Vt.T @ np.diag([1, 1, dd]) @ U.T
+    out = np.zeros(len(valid), bool)
+    out[idx[inl]] = True
+    return Rb, cb - Rb @ ca, out
+
+
+def cv2_affine(P, Q, valid, threshold=0.02):
+    idx = np.flatnonzero(valid)
+    _, A, inl = cv2.estimateAffine3D(P[idx].astype(np.float64), Q[idx].astype(np.float64),
+                                     ransacThreshold=threshold, confidence=0.99)  # fmt: skip
+    A = np.eye(3, 4) if A is None else A
+    U, _, Vt = np.linalg.svd(A[:, :3])  # nearest rotation, for the configuration map
+    out = np.zeros(len(valid), bool)
+    if inl is not None:
+        out[idx[inl.ravel().astype(bool)]] = True
+    return U @ Vt, A[:, 3], out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--keypoints", type=int, default=300)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--tracker", default="lk", help="lk | lk_anchored")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=REPO / "results" / "bench_realtime.json")
+    args = ap.parse_args()
+
+    frames, rel, mask = render(args.frames, args.seed)
+    intr = frames[0].intrinsics
+    uv0 = seed_points(frames[0].rgb, args.keypoints, mask=mask, quality=0.001, min_distance=3)
+    P0, v0 = frame_points(frames[0], uv0, method="median", window=5)
+    uv0, P0 = uv0[v0], P0[v0]
+    n_kp = len(uv0)
+    R_true = np.stack([np.asarray(p.R) for p in rel]).astype(np.float32)
+    t_true = np.stack([np.asarray(p.t) for p in rel]).astype(np.float32)
+    space = discover_config_space(jnp.asarray(R_true), jnp.asarray(t_true))
+    slot = 3
+    est_cfg = PoseEstimatorConfig()
+    estimator = PoseEstimator(est_cfg, intr.as_array(), seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+
+    def pose_jax(P, valid):
+        e = estimator(P0, P, valid)
+        return e.R, e.t, e.inliers
+
+    solvers = {
+        "jax": pose_jax,
+        "numpy": lambda P, valid: numpy_ransac_kabsch(rng, P0, P, valid),
+        "cv2_affine": lambda P, valid: cv2_affine(P0, P, valid),
+    }
+
+    def one_pass(solve, timed: list | None, errors: list | None):
+        tracker = make_tracker(args.tracker)
+        tracker.reset(frames[0].rgb, uv0)
+        pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
+        for k in range(1, len(frames)):
+            f = frames[k]
+            t0 = time.perf_counter()
+            uv, vis = tracker.step(f.rgb)
+            P, valid = frame_points(f, uv, method="median", window=5)
+            R, t, inl = solve(P, valid & vis)
+            q = np.asarray(_to_config(space, jnp.asarray(R, jnp.float32),
+                                      jnp.asarray(t, jnp.float32)))  # fmt: skip
+            u, _ = pd(float(q[slot]), 1.0)
+            dt = time.perf_counter() - t0
+            if timed is not None:
+                timed.append(dt)
+            if errors is not None:
+                dR = np.asarray(R) @ R_true[k].T
+                errors.append(math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+
+    rows = {}
+    for name, solve in solvers.items():
+        one_pass(solve, None, None)  # warm-up: JIT compilation, caches
+        times: list[float] = []
+        errs: list[float] = []
+        for _ in range(args.repeats):
+            one_pass(solve, times, errs)
+        rows[name] = {
+            "median_ms": 1e3 * float(np.median(times)),
+            "p90_ms": 1e3 * float(np.percentile(times, 90)),
+            "steps": len(times),
+            "median_rotation_error_deg": float(np.median(errs)),
+        }
+    base = rows["jax"]["median_ms"]
+    for r in rows.values():
+        r["ratio_vs_jax"] = r["median_ms"] / base
+    # Where the time of the shipped loop goes (one extra pass, component by component).
+    tracker = make_tracker(args.tracker)
+    tracker.reset(frames[0].rgb, uv0)
+    parts = {"track_ms": [], "depth_ms": [], "ransac_ms": [], "control_ms": []}
+    pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
+    for k in range(1, len(frames)):
+        f = frames[k]
+        t0 = time.perf_counter()
+        uv, vis = tracker.step(f.rgb)
+        t1 = time.perf_counter()
+        P, valid = frame_points(f, uv, method="median", window=5)
+        t2 = time.perf_counter()
+        R, t, _ = pose_jax(P, valid & vis)
+        t3 = time.perf_counter()
+        q = np.asarray(_to_config(space, jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)))
+        pd(float(q[slot]), 1.0)
+        t4 = time.perf_counter()
+        for key, a, b in (("track_ms", t0, t1), ("depth_ms", t1, t2), ("ransac_ms", t2, t3),
+                          ("control_ms", t3, t4)):  # fmt: skip
+            parts[key].append(1e3 * (b - a))
+    breakdown = {k: float(np.median(v)) for k, v in parts.items()}
+
+    print(f"real-time loop step, {n_kp} keypoints, {intr.width}x{intr.height}, "
+          f"tracker {args.tracker}, {args.repeats}x{len(frames) - 1} steps")  # fmt: skip
+    print(f"{'pose solver':<12} {'median ms':>10} {'p90 ms':>8} {'ratio':>7} {'rot err deg':>12}")
+    for name, r in rows.items():
+        print(f"{name:<12} {r['median_ms']:>10.2f} {r['p90_ms']:>8.2f} {r['ratio_vs_jax']:>7.2f} "
+              f"{r['median_rotation_error_deg']:>12.3f}")  # fmt: skip
+    print("breakdown of the jax step (median ms):",
+          ", ".join(f"{k[:-3]} {v:.2f}" for k, v in breakdown.items()))  # fmt: skip
+    print(f"target <= 10 ms median: {'met' if base <= 10 else 'NOT met'} ({base:.2f} ms)")
+    out = {
+        "what": "per-step compute of the RVR real-time loop (track + depth + RANSAC-KU + control)",
+        "keypoints": n_kp,
+        "image": [intr.width, intr.height],
+        "tracker": args.tracker,
+        "estimator": {"num_hypotheses": est_cfg.num_hypotheses, "refine": est_cfg.refine},
+        "rows": rows,
+        "breakdown_ms": breakdown,
+        "target_ms": 10.0,
+        "target_met": base <= 10.0,
+        "machine": {
+            "processor": platform.processor(),
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_avg": os.getloadavg(),
+            "jax_devices": [str(d) for d in jax.devices()],
+        },  # fmt: skip
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
