@@ -108,13 +108,19 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--tracker", default="lk", help="lk | lk_anchored")
+    ap.add_argument(
+        "--lk-refine",
+        action="store_true",
+        help="lk: also align every point to its seed template (drift-free, slower)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=REPO / "results" / "bench_realtime.json")
     args = ap.parse_args()
 
+    tkw = {"refine": args.lk_refine} if args.tracker == "lk" else {}
     frames, rel, mask = render(args.frames, args.seed)
     intr = frames[0].intrinsics
-    uv0 = seed_points(frames[0].rgb, args.keypoints, mask=mask, quality=0.001, min_distance=3)
+    uv0 = seed_points(frames[0].rgb, args.keypoints, mask=mask, quality=1e-4, min_distance=2)
     P0, v0 = frame_points(frames[0], uv0, method="median", window=5)
     uv0, P0 = uv0[v0], P0[v0]
     n_kp = len(uv0)
@@ -137,7 +143,7 @@ def main() -> None:
     }
 
     def one_pass(solve, timed: list | None, errors: list | None):
-        tracker = make_tracker(args.tracker)
+        tracker = make_tracker(args.tracker, **tkw)
         tracker.reset(frames[0].rgb, uv0)
         pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
         for k in range(1, len(frames)):
@@ -173,7 +179,7 @@ def main() -> None:
     for r in rows.values():
         r["ratio_vs_jax"] = r["median_ms"] / base
     # Where the time of the shipped loop goes (one extra pass, component by component).
-    tracker = make_tracker(args.tracker)
+    tracker = make_tracker(args.tracker, **tkw)
     tracker.reset(frames[0].rgb, uv0)
     parts = {"track_ms": [], "depth_ms": [], "ransac_ms": [], "control_ms": []}
     pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
@@ -208,6 +214,7 @@ def main() -> None:
         "keypoints": n_kp,
         "image": [intr.width, intr.height],
         "tracker": args.tracker,
+        "tracker_kwargs": tkw,
         "estimator": {"num_hypotheses": est_cfg.num_hypotheses, "refine": est_cfg.refine},
         "rows": rows,
         "breakdown_ms": breakdown,
