@@ -39,10 +39,11 @@ import numpy as np  # noqa: E402
 
 from kpservo.identify import discover_config_space  # noqa: E402
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig  # noqa: E402
+from kpservo.pipeline.identification import grid_seeds  # noqa: E402
 from kpservo.pipeline.rvr import AxisServoConfig, _ScalarPD, _to_config  # noqa: E402
 from kpservo.sim.rvr import RVRTwin, RVRTwinConfig  # noqa: E402
 from kpservo.vision.camera import frame_points  # noqa: E402
-from kpservo.vision.trackers import make_tracker, seed_points  # noqa: E402
+from kpservo.vision.trackers import make_tracker  # noqa: E402
 
 
 def render(n_frames: int, seed: int):
@@ -109,18 +110,21 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--tracker", default="lk", help="lk | lk_anchored")
     ap.add_argument(
-        "--lk-refine",
+        "--no-lk-refine",
         action="store_true",
-        help="lk: also align every point to its seed template (drift-free, slower)",
+        help="lk: skip the template alignment to the seed frame (drifts; faster)",
     )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=REPO / "results" / "bench_realtime.json")
     args = ap.parse_args()
 
-    tkw = {"refine": args.lk_refine} if args.tracker == "lk" else {}
+    tkw = {"refine": False} if args.tracker == "lk" and args.no_lk_refine else {}
     frames, rel, mask = render(args.frames, args.seed)
     intr = frames[0].intrinsics
-    uv0 = seed_points(frames[0].rgb, args.keypoints, mask=mask, quality=1e-4, min_distance=2)
+    # Trackable grid points on the top plate (as the identification seeds the body), thinned
+    # evenly to the requested count.
+    uv0 = grid_seeds(frames[0].rgb, mask, 3)
+    uv0 = uv0[np.linspace(0, len(uv0) - 1, min(args.keypoints, len(uv0))).astype(int)]
     P0, v0 = frame_points(frames[0], uv0, method="median", window=5)
     uv0, P0 = uv0[v0], P0[v0]
     n_kp = len(uv0)

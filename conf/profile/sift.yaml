@@ -9,7 +9,7 @@ depth_sigma_rel: 0.00513561
 depth_corr_weight: 0
 depth_corr_px: 30
 outlier_rate: 0.0373409
-outlier_radius_px: 229.923
+outlier_radius_px: 200
 dropout_rate: 0.080168
 burst_start_rate: 0.037353
 burst_end_rate: 0.0912606
