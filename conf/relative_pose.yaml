@@ -15,7 +15,7 @@ mode: auto             # direct | chain | auto (direct, chain when frame 0 gives
 chain_min_inliers: 30
 
 matcher:
-  name: sift
+  name: xfeat            # sift | orb | xfeat | xfeat+lighterglue
   ratio: 0.85
   mutual: false
   max_features: 0

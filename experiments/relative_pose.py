@@ -59,7 +59,7 @@ log = logging.getLogger("relative_pose")
 
 @dataclasses.dataclass
 class MatcherConf:
-    name: str = "sift"  # sift | orb | xfeat | xfeat+lighterglue
+    name: str = "xfeat"  # sift | orb | xfeat | xfeat+lighterglue
     ratio: float = 0.85  # Lowe's ratio (sift, orb); paper: 0.85
     mutual: bool = False  # sift: also require mutual nearest neighbours
     max_features: int = 0  # sift/orb feature cap (0 = all for SIFT)
@@ -132,8 +132,16 @@ _PAD = 256  # matches are padded to a multiple of this so RANSAC compiles for fe
 
 @jax.jit(static_argnames=("num_hypotheses", "lo_iterations", "min_inliers"))
 def _ransac(key, P, Q, valid, threshold, *, num_hypotheses, lo_iterations, min_inliers):
-    return ransac_kabsch(key, P, Q, valid, num_hypotheses=num_hypotheses, threshold=threshold,
-                         lo_iterations=lo_iterations, min_inliers=min_inliers)  # fmt: skip
+    return ransac_kabsch(
+        key,
+        P,
+        Q,
+        valid,
+        num_hypotheses=num_hypotheses,
+        threshold=threshold,
+        lo_iterations=lo_iterations,
+        min_inliers=min_inliers,
+    )
 
 
 def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacConf):
@@ -144,9 +152,16 @@ def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacCon
     Qp = np.zeros((m, 3), np.float32)
     vp = np.zeros(m, bool)
     Pp[:n], Qp[:n], vp[:n] = P, Q, valid
-    res = _ransac(key, jnp.asarray(Pp), jnp.asarray(Qp), jnp.asarray(vp), rc.threshold_m,
-                  num_hypotheses=rc.num_hypotheses, lo_iterations=rc.lo_iterations,
-                  min_inliers=rc.min_inliers)  # fmt: skip
+    res = _ransac(
+        key,
+        jnp.asarray(Pp),
+        jnp.asarray(Qp),
+        jnp.asarray(vp),
+        rc.threshold_m,
+        num_hypotheses=rc.num_hypotheses,
+        lo_iterations=rc.lo_iterations,
+        min_inliers=rc.min_inliers,
+    )
     T = np.eye(4)
     T[:3, :3] = np.asarray(res.pose.R, np.float64)
     T[:3, 3] = np.asarray(res.pose.t, np.float64)
@@ -157,8 +172,13 @@ def _hat(v: np.ndarray) -> np.ndarray:
     """(N, 3) -> (N, 3, 3) cross-product matrices."""
     z = np.zeros(len(v))
     return np.stack(
-        [np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1),
-         np.stack([-v[:, 1], v[:, 0], z], 1)], axis=1)  # fmt: skip
+        [
+            np.stack([z, -v[:, 2], v[:, 1]], 1),
+            np.stack([v[:, 2], z, -v[:, 0]], 1),
+            np.stack([-v[:, 1], v[:, 0], z], 1),
+        ],
+        axis=1,
+    )
 
 
 def point_covariance(X: np.ndarray, fx: float, sigma_px: float, depth_k: float) -> np.ndarray:
@@ -173,8 +193,9 @@ def point_covariance(X: np.ndarray, fx: float, sigma_px: float, depth_k: float) 
     )
 
 
-def refine_pose_ray(T: np.ndarray, P: np.ndarray, Q: np.ndarray, fx: float,
-                    rc: RefineConf) -> np.ndarray:  # fmt: skip
+def refine_pose_ray(
+    T: np.ndarray, P: np.ndarray, Q: np.ndarray, fx: float, rc: RefineConf
+) -> np.ndarray:
     """Ray-aware refinement of T (P -> Q): Gauss–Newton on Σ_i ρ(r_iᵀ S_i⁻¹ r_i) with
     r_i = q_i − (R p_i + t), S_i = C(q_i) + R C(p_i) Rᵀ and ρ Huber. Depth noise is far larger
     along the ray than across it; plain Kabsch weighs both alike and lets the far, noisy
@@ -236,8 +257,13 @@ class Estimator:
         Pb, _ = back_project(m.kpts1, zb, self.intrinsics)
         T, inl, ok = fit_pose(key, Pa, Pb, va & vb, self.ransac)
         if ok and self.refine is not None and self.refine.enabled:
-            T = refine_pose_ray(T, Pa[inl].astype(np.float64), Pb[inl].astype(np.float64),
-                                self.intrinsics.fx, self.refine)  # fmt: skip
+            T = refine_pose_ray(
+                T,
+                Pa[inl].astype(np.float64),
+                Pb[inl].astype(np.float64),
+                self.intrinsics.fx,
+                self.refine,
+            )
         return T, int(inl.sum()), len(m), ok
 
     def run(self, frames) -> list[dict]:
@@ -305,20 +331,34 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
     info.update(scale=reg.scale, du=reg.du, dv=reg.dv)
     mc = cfg.matcher
     if mc.name == "sift":
-        matcher = make_matcher("sift", ratio=mc.ratio, mutual=mc.mutual,
-                               max_features=mc.max_features)  # fmt: skip
+        matcher = make_matcher(
+            "sift", ratio=mc.ratio, mutual=mc.mutual, max_features=mc.max_features
+        )
     elif mc.name == "orb":
         matcher = make_matcher("orb", ratio=mc.ratio, max_features=mc.max_features or 2000)
     else:
         matcher = make_matcher(mc.name, top_k=mc.top_k)
     dc = cfg.depth
-    depth_kwargs = dict(method=dc.method, window=dc.window, edge_threshold=dc.edge_threshold,
-                        min_depth=dc.min_depth, max_depth=dc.max_depth)  # fmt: skip
+    depth_kwargs = dict(
+        method=dc.method,
+        window=dc.window,
+        edge_threshold=dc.edge_threshold,
+        min_depth=dc.min_depth,
+        max_depth=dc.max_depth,
+    )
     if cfg.mode not in ("direct", "chain", "auto"):
         raise ValueError(f"mode must be direct, chain or auto, got {cfg.mode!r}")
-    est = Estimator(matcher, depth_kwargs, cfg.ransac, reg.colour_intrinsics(folder.intrinsics),
-                    reg, folder.intrinsics, cfg.mode, cfg.chain_min_inliers,
-                    cfg.refine)  # fmt: skip
+    est = Estimator(
+        matcher,
+        depth_kwargs,
+        cfg.ransac,
+        reg.colour_intrinsics(folder.intrinsics),
+        reg,
+        folder.intrinsics,
+        cfg.mode,
+        cfg.chain_min_inliers,
+        cfg.refine,
+    )
     return est, info
 
 
@@ -330,8 +370,14 @@ def evaluate(results: list[dict], folder) -> np.ndarray:
 
 
 def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
-    folder = read_rgbd_folder(cfg.data_dir, depth_scale=cfg.depth_scale, first=cfg.first,
-                              last=cfg.last, stride=cfg.stride, require_poses=True)  # fmt: skip
+    folder = read_rgbd_folder(
+        cfg.data_dir,
+        depth_scale=cfg.depth_scale,
+        first=cfg.first,
+        last=cfg.last,
+        stride=cfg.stride,
+        require_poses=True,
+    )
     if len(folder) < 2:
         raise ValueError(f"need at least 2 frames, got {len(folder)} in {folder.root}")
     frames = [folder.frame(k) for k in range(len(folder))]
@@ -352,8 +398,11 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
         "registration": reg_info,
         "seconds": t_ours,
     }
-    log.info("ours: rot %s deg, trans %s m", metrics["rotation_error_deg"],
-             metrics["translation_error_m"])  # fmt: skip
+    log.info(
+        "ours: rot %s deg, trans %s m",
+        metrics["rotation_error_deg"],
+        metrics["translation_error_m"],
+    )
     base_err = None
     if cfg.baseline:
         t0 = time.perf_counter()
@@ -372,20 +421,39 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
             "translation_median": metrics["translation_error_m"]["median"]
             / max(metrics["baseline"]["translation_error_m"]["median"], 1e-12),
         }
-        log.info("baseline: rot %s deg, trans %s m; ratios %s",
-                 metrics["baseline"]["rotation_error_deg"],
-                 metrics["baseline"]["translation_error_m"], metrics["ratio_to_baseline"])  # fmt: skip
+        log.info(
+            "baseline: rot %s deg, trans %s m; ratios %s",
+            metrics["baseline"]["rotation_error_deg"],
+            metrics["baseline"]["translation_error_m"],
+            metrics["ratio_to_baseline"],
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "per_frame.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        head = ["k", "frame_id", "rotation_error_deg", "translation_error_m", "num_matches",
-                "num_inliers", "ok", "chained"]  # fmt: skip
+        head = [
+            "k",
+            "frame_id",
+            "rotation_error_deg",
+            "translation_error_m",
+            "num_matches",
+            "num_inliers",
+            "ok",
+            "chained",
+        ]
         if base_err is not None:
             head += ["baseline_rotation_error_deg", "baseline_translation_error_m"]
         w.writerow(head)
         for k, r in enumerate(ours):
-            row = [k, folder.ids[k], f"{err[k, 0]:.6f}", f"{err[k, 1]:.6f}", r["num_matches"],
-                   r["num_inliers"], int(r["ok"]), int(r["chained"])]  # fmt: skip
+            row = [
+                k,
+                folder.ids[k],
+                f"{err[k, 0]:.6f}",
+                f"{err[k, 1]:.6f}",
+                r["num_matches"],
+                r["num_inliers"],
+                int(r["ok"]),
+                int(r["chained"]),
+            ]
             if base_err is not None:
                 row += [f"{base_err[k, 0]:.6f}", f"{base_err[k, 1]:.6f}"]
             w.writerow(row)

@@ -495,6 +495,14 @@ def main(argv=None) -> int:
             f"{b:>6} {_fmt_rate(r['steps_per_s']):>12} {r['ratio_vs_loop']:>8.1f} "
             f"{r['first_call_s']:>13.1f}"
         )
+    # The machine is shared: measure the baseline again after the engine and keep the faster
+    # of the two (the conservative ratio).
+    base2 = bench_baseline(bench.engine, bench.ident, params, base_steps, 3 if not quick else 1)
+    base["steps_per_s_before_after"] = [base_rate, base2["steps_per_s"]]
+    base_rate = base["steps_per_s"] = max(base_rate, base2["steps_per_s"])
+    for r in rows:
+        r["ratio_vs_loop"] = r["steps_per_s"] / base_rate
+    print(f"loop baseline again: {base2['steps_per_s']:.0f} steps/s; using {base_rate:.0f}")
     best = max(rows, key=lambda r: r["steps_per_s"])
 
     # Floor from FLOPs and bytes.

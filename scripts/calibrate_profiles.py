@@ -139,8 +139,9 @@ def main() -> None:
             f"({st['num_outliers']} outliers > {args.outlier_px:g} px), "
             f"{st['mean_reports_per_frame']:.0f} reports/frame",
             f"pixel bias {st['pixel_bias_px'][0]:+.3f}, {st['pixel_bias_px'][1]:+.3f} px; "
-            f"inlier p90 {st['pixel_p90_inliers_px']:.2f} px; bursts {st['per_frame']['num_bursts']}"
-            f" (mean {st['per_frame']['mean_burst_frames']:.1f} scored frames)",
+            f"inlier p90 {st['pixel_p90_inliers_px']:.2f} px; runs of >= 2 missing frames "
+            f"{st['per_frame']['num_bursts']} (mean {st['per_frame']['mean_burst_frames']:.1f} "
+            "scored frames)",
         ]
         (args.conf_dir / f"{m}.yaml").write_text(calibrate.profile_yaml(m, est, header))
         summary["profiles"][m] = {"profile": est.profile_fields(), "stats": st,

@@ -49,42 +49,53 @@ MAX_STEPS = 300
 
 
 def pixel_row(seed: int) -> dict:
-    """One end-to-end pixel-level scene (as scripts/servo_seeds.py, without the GT baseline)."""
+    """One end-to-end pixel-level scene (as scripts/servo_seeds.py, without the GT baseline).
+
+    The identification runs first, on its own (as run_tshape would run it), so that its dims
+    are known even when the servo stage refuses the identified space (d != 3 gives a
+    non-square input map)."""
     from kpservo.pipeline.estimate import PoseEstimatorConfig
-    from kpservo.pipeline.identification import IdentificationConfig
+    from kpservo.pipeline.identification import IdentificationConfig, run_identification
     from kpservo.pipeline.servo import ServoConfig
     from kpservo.pipeline.tshape_run import run_tshape
-    from kpservo.sim.tshape import TShapeConfig
+    from kpservo.sim.explore import ExploreConfig, explore
+    from kpservo.sim.tshape import TShapeConfig, TShapeWorld
 
     world = TShapeConfig(seed=seed, depth_noise_kind="iid", **WORLD_KW)
     est = PoseEstimatorConfig()
+    ident_cfg = IdentificationConfig(estimator=est, seed=seed)
+    tilt, az, yaw = (math.degrees(a) for a in world.plane_angles_rad())
+    row = {"seed": seed, "tilt_deg": tilt, "azimuth_deg": az, "yaw_deg": yaw}
     t0 = time.perf_counter()
     try:
-        run = run_tshape(
-            world, IdentificationConfig(estimator=est, seed=seed),
-            ServoConfig(estimator=est, seed=seed), gt_baseline=False,
-        )  # fmt: skip
+        with TShapeWorld(world) as w:
+            w.reset(qpos=np.zeros(3))
+            commands = explore(seed, w.joint_range, np.zeros(3), ExploreConfig(dt_s=world.dt_s))
+            ident, _ = run_identification(w, w, commands, world.dt_s, ident_cfg)
     except ValueError as exc:  # identification gave up (too few keypoints, poses failed)
-        return {"seed": seed, "dims": None, "dims_correct": False, "converged": False,
-                "steps": MAX_STEPS, "final_t_mm": float("nan"), "final_r_deg": float("nan"),
-                "success": False, "error": str(exc), "wall_s": time.perf_counter() - t0}  # fmt: skip
-    dims = tuple(int(d) for d in run.ident.dims)
+        return row | {"dims": None, "dims_correct": False, "converged": False,
+                      "steps": MAX_STEPS, "final_t_mm": float("nan"),
+                      "final_r_deg": float("nan"), "success": False,
+                      "error": f"identification: {exc}",
+                      "wall_s": time.perf_counter() - t0}  # fmt: skip
+    dims = tuple(int(d) for d in ident.dims)
+    row |= {"dims": list(dims), "dims_correct": dims == (2, 1),
+            "num_keypoints": int(ident.uv0.shape[0])}  # fmt: skip
+    try:
+        run = run_tshape(world, ident_cfg, ServoConfig(estimator=est, seed=seed),
+                         identification=ident, gt_baseline=False)  # fmt: skip
+    except ValueError as exc:  # the servo stage refuses the space (e.g. d != number of inputs)
+        return row | {"converged": False, "steps": MAX_STEPS, "final_t_mm": float("nan"),
+                      "final_r_deg": float("nan"), "success": False, "error": f"servo: {exc}",
+                      "wall_s": time.perf_counter() - t0}  # fmt: skip
     et, er = run.final_error["translation_m"], run.final_error["rotation_deg"]
     ok = dims == (2, 1) and et <= TOL_T_M and er <= TOL_R_DEG
-    tilt, az, yaw = (math.degrees(a) for a in world.plane_angles_rad())
-    return {
-        "seed": seed,
-        "tilt_deg": tilt,
-        "azimuth_deg": az,
-        "yaw_deg": yaw,
-        "dims": list(dims),
-        "dims_correct": dims == (2, 1),
+    return row | {
         "converged": bool(run.servo.converged),
         "steps": int(run.servo.steps),
         "final_t_mm": 1e3 * et,
         "final_r_deg": er,
         "success": bool(ok),
-        "num_keypoints": int(run.ident.uv0.shape[0]),
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -189,7 +200,12 @@ def main() -> None:
                     help="keypoint-level worlds per pixel seed with that seed's plane fixed "
                          "(0: skip; one compile per seed)")  # fmt: skip
     ap.add_argument("--profile", default="lk_anchored", help="conf/profile/<name>.yaml")
-    ap.add_argument("--num-keypoints", type=int, default=128)
+    ap.add_argument(
+        "--num-keypoints",
+        type=int,
+        default=256,
+        help="the pipeline tracks ~270-560 keypoints per scene",
+    )
     ap.add_argument("--num-hypotheses", type=int, default=128)
     ap.add_argument("--key", type=int, default=7, help="seed of the keypoint-level worlds")
     ap.add_argument("--cache", type=Path, default=ROOT / "outputs/consistency/pixel_rows.jsonl")

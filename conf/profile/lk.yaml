@@ -10,7 +10,7 @@ depth_corr_weight: 0
 depth_corr_px: 30
 outlier_rate: 0.000434774
 outlier_radius_px: 7.56216
-dropout_rate: 0
+dropout_rate: 1e-06
 burst_start_rate: 8.28072e-05
-burst_end_rate: 0
+burst_end_rate: 1e-06
 quantise: false

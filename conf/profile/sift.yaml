@@ -10,7 +10,7 @@ depth_corr_weight: 0
 depth_corr_px: 30
 outlier_rate: 0.0373409
 outlier_radius_px: 200
-dropout_rate: 0.080168
-burst_start_rate: 0.037353
-burst_end_rate: 0.0912606
+dropout_rate: 0.157598
+burst_start_rate: 0.019147
+burst_end_rate: 0.0665238
 quantise: false

@@ -10,7 +10,7 @@ depth_corr_weight: 0
 depth_corr_px: 30
 outlier_rate: 0.449605
 outlier_radius_px: 81.948
-dropout_rate: 0.118725
-burst_start_rate: 0.0476582
-burst_end_rate: 0.0310497
+dropout_rate: 0.309895
+burst_start_rate: 0.0256658
+burst_end_rate: 0.0245274
 quantise: false

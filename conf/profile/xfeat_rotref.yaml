@@ -10,7 +10,7 @@ depth_corr_weight: 0
 depth_corr_px: 30
 outlier_rate: 0.355036
 outlier_radius_px: 93.0534
-dropout_rate: 0.124918
-burst_start_rate: 0.0474689
-burst_end_rate: 0.0276803
+dropout_rate: 0.322008
+burst_start_rate: 0.0239995
+burst_end_rate: 0.0197735
 quantise: false

@@ -184,7 +184,7 @@ def load_profile(name_or_path: str, profile_dir: Path | None = None):
     return TrackerProfile(**kw), p
 
 
-def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
     """Wilson score interval of a binomial rate k/n (95 % by default); (0, 1) when n = 0.
     (E. B. Wilson, JASA 1927.)"""
     if n <= 0:
@@ -359,7 +359,7 @@ def run_job(conf: AblateConf, out_dir: str | Path | None = None, engine=None, lo
     parts = []
     for start in range(0, total, chunk):
         idx = np.arange(start, start + chunk) % total  # pad the last chunk (same shape)
-        m = engine.run(keys[idx], jax.tree_util.tree_map(lambda x: x[idx], stacked))
+        m = engine.run(keys[idx], jax.tree_util.tree_map(lambda x, i=idx: x[i], stacked))
         n_real = min(chunk, total - start)
         parts.append({k: v[:n_real] for k, v in m.items()})
         log(f"  worlds {start + n_real}/{total}: {time.perf_counter() - t0:.1f} s")
@@ -402,14 +402,18 @@ def summarize(metrics: dict[str, np.ndarray], sl: slice, axes: dict) -> dict:
         "converged_given_dims_rate": float(
             np.mean(metrics["converged"][sl][metrics["dims_correct"][sl]])
         ) if np.any(metrics["dims_correct"][sl]) else float("nan"),
-        "median_final_error_translation_m": float(np.median(metrics["final_error_translation_m"][sl])),
-        "median_final_error_rotation_deg": float(np.median(metrics["final_error_rotation_deg"][sl])),
+        "median_final_error_translation_m": _median(metrics["final_error_translation_m"][sl]),
+        "median_final_error_rotation_deg": _median(metrics["final_error_rotation_deg"][sl]),
         # over the successful worlds (a failure has no step count to converge)
         "median_steps": float(np.median(steps)) if steps.size else float("nan"),
         "median_ransac_inliers": float(np.median(metrics["ransac_inliers_mean"][sl])),
         "median_plane_error_deg": float(np.median(metrics["plane_error_deg"][sl])),
     })  # fmt: skip
     return row
+
+
+def _median(x) -> float:
+    return float(np.median(x))
 
 
 def write_world_csv(path: Path, metrics: dict, axes: list[dict], worlds: int) -> None:
@@ -421,7 +425,9 @@ def write_world_csv(path: Path, metrics: dict, axes: list[dict], worlds: int) ->
         for i, ax in enumerate(axes):
             for j in range(worlds):
                 b = i * worlds + j
-                w.writerow([i, j, *(ax[k] for k in names), *(_plain(metrics[m][b]) for m in mnames)])
+                w.writerow(
+                    [i, j, *(ax[k] for k in names), *(_plain(metrics[m][b]) for m in mnames)]
+                )
 
 
 def _plain(x):

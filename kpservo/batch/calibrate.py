@@ -21,12 +21,12 @@ From the errors (``estimate_profile``):
   shows up as noise, and the bias is reported beside it);
 - ``outlier_rate``: fraction of reports with |e| > ``outlier_px``; ``outlier_radius_px`` from
   their mean squared jump under the model's uniform-annulus law (E r² = (r_min² + r_max²)/2);
-- missing reports (not reported, or no depth reading, while the point is in view) split by run
-  length: isolated one-frame gaps are i.i.d. dropouts, runs of ≥ 2 frames are occlusion bursts
-  of the model's two-state Markov chain. The chain's end rate e is the geometric MLE from the
-  runs' informative transitions (censored runs included, so a tracker whose lost points never
-  return gets e = 0); its start rate s = (long runs) / (opportunities · (1 − e)), and the
-  chain's expected one-frame runs, (long runs) · e / (1 − e), are taken off the dropouts;
+- missing reports (not reported, or no depth reading, while the point is in view): the model
+  says a point is missing when its two-state Markov chain is occluded (start s, end e per
+  frame) or an i.i.d. dropout (d) hits it. (s, e, d) are fitted by maximum likelihood of that
+  hidden Markov model over every point's sequence (forward algorithm; frame 0, the reference,
+  starts visible), so censored bursts count and a tracker whose lost points never return gets
+  e ≈ 0. Run-length counts (isolated gaps, bursts of ≥ 2 frames) are reported beside it;
 - ``depth_sigma_rel``: 1.4826 · MAD of z_read / z_true − 1 over inliers, where z_read is read
   from the noisy depth map with the pipeline's depth sampling (5×5 median) and z_true from the
   clean map at the same pixel: the depth noise the pose estimator really sees.
@@ -219,21 +219,24 @@ def burst_statistics(records: Sequence[SequenceRecord]) -> dict:
                         n_long_ended += 1
                 else:
                     n_iso += 1
-    if n_long == 0:
-        e = 1.0
-    elif exposure == 0:
-        e = 1.0
-    else:
-        e = n_long_ended / exposure
-    e_c = min(e, 0.95)  # the corrections below divide by 1 − e
+    # Run-length estimates (exact when there are no i.i.d. dropouts; the HMM fit's start).
+    e = n_long_ended / exposure if n_long and exposure else 1.0
+    e_c = min(e, 0.95)
     s = n_long / max(opportunities, 1) / (1.0 - e_c) if n_long else 0.0
     chain_singles = n_long * e_c / (1.0 - e_c) if n_long else 0.0
     in_long = int(np.sum(lengths)) if lengths else 0
     dropout = max(n_iso - chain_singles, 0.0) / max(n_scored - in_long, 1)
+    hmm = fit_missing_hmm(records, init=(min(max(s, 1e-4), 0.5), min(max(e, 1e-3), 0.99),
+                                         min(max(dropout, 1e-4), 0.5)))  # fmt: skip
     return {
-        "dropout_rate": float(dropout),
-        "burst_start_rate": float(min(s, 1.0)),
-        "burst_end_rate": float(e),
+        "dropout_rate": hmm["dropout_rate"],
+        "burst_start_rate": hmm["burst_start_rate"],
+        "burst_end_rate": hmm["burst_end_rate"],
+        "hmm_log_likelihood": hmm["log_likelihood"],
+        "runs_dropout_rate": float(dropout),
+        "runs_burst_start_rate": float(min(s, 1.0)),
+        "runs_burst_end_rate": float(e),
+        "num_opportunities": int(opportunities),
         "num_isolated_gaps": int(n_iso),
         "num_bursts": int(n_long),
         "num_bursts_ended": int(n_long_ended),
@@ -242,6 +245,67 @@ def burst_statistics(records: Sequence[SequenceRecord]) -> dict:
             sum(int(np.sum(r.in_view & ~r.reported)) for r in records) / max(n_scored, 1)
         ),
     }
+
+
+def _hmm_log_likelihood(miss, view, weight, s: float, e: float, d: float) -> float:
+    """log P(missing pattern | s, e, d) of the occlusion chain + i.i.d. dropout model.
+
+    miss, view: (F, P) bool point sequences (missing report; in view), weight: (P,) how many
+    points share each sequence. Hidden state per point visible / occluded, visible at frame 0
+    (the reference); each frame the chain moves (visible -> occluded with s, occluded ->
+    visible with e), then emits: occluded -> missing; visible -> missing with d. A point out
+    of view emits nothing (likelihood 1)."""
+    ll = np.zeros(miss.shape[1])
+    a_v = np.ones(miss.shape[1])
+    a_o = np.zeros(miss.shape[1])
+    for k in range(miss.shape[0]):
+        p_v = a_v * (1 - s) + a_o * e
+        p_o = a_v * s + a_o * (1 - e)
+        m, v = miss[k], view[k]
+        em_v = np.where(v, np.where(m, d, 1 - d), 1.0)
+        em_o = np.where(v, np.where(m, 1.0, 0.0), 1.0)
+        a_v, a_o = p_v * em_v, p_o * em_o
+        c = np.maximum(a_v + a_o, 1e-300)
+        ll += np.log(c)
+        a_v, a_o = a_v / c, a_o / c
+    return float(ll @ weight)
+
+
+def fit_missing_hmm(records: Sequence[SequenceRecord], init=(0.01, 0.2, 0.01)) -> dict:
+    """Maximum-likelihood (s, e, d) per scored frame of the missing-report model (see
+    ``_hmm_log_likelihood``), over every record's in-view points."""
+    from scipy.optimize import minimize
+    from scipy.special import expit
+
+    # Every point's sequence, padded to the longest record (padding: out of view), and
+    # identical sequences merged with a count (most points of a good tracker never miss).
+    f_max = max(r.reported.shape[0] for r in records)
+    cols = []
+    for r in records:
+        pad = f_max - r.reported.shape[0]
+        miss = np.pad(r.in_view & ~r.reported, ((0, pad), (0, 0)))
+        view = np.pad(r.in_view, ((0, pad), (0, 0)))
+        cols.append(np.concatenate([miss, view]).T)  # (N, 2F)
+    uniq, counts = np.unique(np.concatenate(cols), axis=0, return_counts=True)
+    miss, view = uniq[:, :f_max].T, uniq[:, f_max:].T
+    weight = counts.astype(float)
+    if not np.any(miss):
+        return {"burst_start_rate": 0.0, "burst_end_rate": 1.0, "dropout_rate": 0.0,
+                "log_likelihood": 0.0}  # fmt: skip
+    eps = 1e-6
+
+    def unpack(x):
+        return eps + (1 - 2 * eps) * expit(np.asarray(x))
+
+    def nll(x):
+        return -_hmm_log_likelihood(miss, view, weight, *unpack(x))
+
+    x0 = np.log(np.asarray(init) / (1 - np.asarray(init)))
+    res = minimize(nll, x0, method="Nelder-Mead",
+                   options={"xatol": 1e-4, "fatol": 1e-3, "maxiter": 600})  # fmt: skip
+    s, e, d = (float(v) for v in unpack(res.x))
+    return {"burst_start_rate": s, "burst_end_rate": e, "dropout_rate": d,
+            "log_likelihood": float(-res.fun)}  # fmt: skip
 
 
 def estimate_profile(

@@ -434,8 +434,9 @@ def estimate_depth_registration(
 
     lo, hi = scale_range
     r = shift_range_px
-    c0, s0, du0, dv0 = search(np.arange(lo, hi + 1e-9, 0.02), np.arange(-r, r + 1e-9, 4.0),
-                              np.arange(-r, r + 1e-9, 4.0))  # fmt: skip
+    c0, s0, du0, dv0 = search(
+        np.arange(lo, hi + 1e-9, 0.02), np.arange(-r, r + 1e-9, 4.0), np.arange(-r, r + 1e-9, 4.0)
+    )
     c1, s1, du1, dv1 = search(
         np.arange(s0 - 0.02, s0 + 0.02 + 1e-9, 0.005),
         np.arange(du0 - 4, du0 + 4 + 1e-9, 1.0),

@@ -140,8 +140,14 @@ def discover_moving_keypoints(
     s = seeds.shape[0]
     if s == 0 or t < 2:
         z2 = np.zeros((0, 2), np.float32)
-        return MovingKeypoints(z2, np.zeros((t, 0, 2), np.float32), np.zeros((t, 0), bool),
-                               np.zeros(0, np.float32), seeds, np.zeros(s, bool))  # fmt: skip
+        return MovingKeypoints(
+            z2,
+            np.zeros((t, 0, 2), np.float32),
+            np.zeros((t, 0), bool),
+            np.zeros(0, np.float32),
+            seeds,
+            np.zeros(s, bool),
+        )
     tr = tracker.track(list(arr), seeds)
     disp = np.linalg.norm(tr.uv - tr.uv[0:1], axis=2)
     disp = np.where(tr.visible, disp, 0.0).max(axis=0)
@@ -153,5 +159,6 @@ def discover_moving_keypoints(
         j = np.clip(np.rint(seeds[:, 0]).astype(int), 0, w - 1)
         i = np.clip(np.rint(seeds[:, 1]).astype(int), 0, h - 1)
         kept &= m0[i, j]
-    return MovingKeypoints(seeds[kept], tr.uv[:, kept], tr.visible[:, kept],
-                           disp[kept].astype(np.float32), seeds, kept)  # fmt: skip
+    return MovingKeypoints(
+        seeds[kept], tr.uv[:, kept], tr.visible[:, kept], disp[kept].astype(np.float32), seeds, kept
+    )

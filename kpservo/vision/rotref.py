@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kpservo.vision.matchers.protocol import Features, Matches, MatcherBase, check_mask
+from kpservo.vision.matchers.protocol import Features, MatcherBase, Matches, check_mask
 
 RANSAC_MODELS = ("homography", "similarity", "fundamental")
 
@@ -61,15 +61,20 @@ def ransac_inliers_2d(
     b = np.ascontiguousarray(p1, np.float32).reshape(-1, 1, 2)
     # OpenCV's RANSAC draws from a fixed-seed RNG, so results are reproducible.
     if model == "homography":
-        _, mask = cv2.findHomography(a, b, cv2.RANSAC, threshold_px, maxIters=max_iters,
-                                     confidence=confidence)  # fmt: skip
+        _, mask = cv2.findHomography(
+            a, b, cv2.RANSAC, threshold_px, maxIters=max_iters, confidence=confidence
+        )
     elif model == "similarity":
-        _, mask = cv2.estimateAffinePartial2D(a, b, method=cv2.RANSAC,
-                                              ransacReprojThreshold=threshold_px,
-                                              maxIters=max_iters, confidence=confidence)  # fmt: skip
+        _, mask = cv2.estimateAffinePartial2D(
+            a,
+            b,
+            method=cv2.RANSAC,
+            ransacReprojThreshold=threshold_px,
+            maxIters=max_iters,
+            confidence=confidence,
+        )
     else:
-        _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, threshold_px, confidence,
-                                         max_iters)  # fmt: skip
+        _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, threshold_px, confidence, max_iters)
     if mask is None:
         return np.zeros(n, bool)
     return mask.reshape(-1).astype(bool)
@@ -183,13 +188,23 @@ class RotRefMatcher:
         for j in range(self.num_refs):
             angle = j * 360.0 / self.num_refs
             if j == 0:
-                ref = RotatedReference(0.0, np.array([[1.0, 0, 0], [0, 1.0, 0]]), base,
-                                       np.arange(len(base), dtype=np.int64))  # fmt: skip
+                ref = RotatedReference(
+                    0.0,
+                    np.array([[1.0, 0, 0], [0, 1.0, 0]]),
+                    base,
+                    np.arange(len(base), dtype=np.int64),
+                )
                 self.references.append(ref)
                 continue
             A, size = self._canvas(self.center, angle, w, h)
-            rot = cv2.warpAffine(image, A, size, flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+            rot = cv2.warpAffine(
+                image,
+                A,
+                size,
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
             # Keep detections off the canvas' black border: its edge is an artificial feature.
             rmask = cv2.warpAffine(full, A, size, flags=cv2.INTER_NEAREST, borderValue=0)
             rmask = cv2.erode(rmask, np.ones((5, 5), np.uint8)).astype(bool)
@@ -246,13 +261,20 @@ class RotRefMatcher:
             m = self.matcher.match_features(ref.features, frame)
             if len(m) == 0:
                 continue
-            inl = ransac_inliers_2d(m.kpts0, m.kpts1, model=self.ransac_model,
-                                    threshold_px=self.ransac_threshold_px)  # fmt: skip
+            inl = ransac_inliers_2d(
+                m.kpts0, m.kpts1, model=self.ransac_model, threshold_px=self.ransac_threshold_px
+            )
             counts[j] = int(inl.sum())
             if best[0] < 0 or counts[j] > counts[best[0]]:
                 ids = ref.ref_index[m.idx0]
                 mm = Matches(ids, m.idx1, self.reference.kpts[ids], m.kpts1, m.scores)
                 best = (j, mm, inl)
         j = max(best[0], 0)
-        return RotRefResult(best[1], best[2], j, self.references[j].angle_deg if self.references else 0.0,
-                            counts, frame)  # fmt: skip
+        return RotRefResult(
+            best[1],
+            best[2],
+            j,
+            self.references[j].angle_deg if self.references else 0.0,
+            counts,
+            frame,
+        )

@@ -103,10 +103,12 @@ def test_burst_statistics_counts_runs_exactly():
     assert b["num_bursts"] == 2 and b["num_bursts_ended"] == 1
     # Informative transitions: the ended run of 3 gives 2 (one stay, one end); the censored run
     # of 2 gives 0 -> e = 1/2.
-    assert b["burst_end_rate"] == pytest.approx(0.5)
+    assert b["runs_burst_end_rate"] == pytest.approx(0.5)
     # Opportunities: frames 0, 1, 3, 7 (frame 0 is the reference) = 4 of which 2 long starts;
     # s = 2 / 4 / (1 - e) = 1.
-    assert b["burst_start_rate"] == pytest.approx(1.0)
+    assert b["num_opportunities"] == 4
+    assert b["runs_burst_start_rate"] == pytest.approx(1.0)
+    assert b["missing_fraction"] == pytest.approx(6 / 9)
 
 
 def test_lost_for_good_gives_an_absorbing_burst_and_strides_convert_rates():
@@ -117,10 +119,17 @@ def test_lost_for_good_gives_an_absorbing_burst_and_strides_convert_rates():
     rec = calibrate.SequenceRecord(uv, np.zeros((F, N, 2)), rep, np.ones((F, N), bool),
                                    np.zeros((F, N)), stride=1)  # fmt: skip
     est = calibrate.estimate_profile([rec])
-    assert est.burst_end_rate == 0.0
-    assert est.burst_start_rate > 0
-    est3 = calibrate.estimate_profile([calibrate.SequenceRecord(
-        rec.uv, rec.uv_true, rec.reported, rec.in_view, rec.depth_rel_error, stride=3)])
+    assert est.burst_end_rate < 1e-3  # lost points never come back
+    # Five of 20 points lost once over 10 chances each: s ≈ 5 / (20 · 10) (MLE of the chain).
+    assert est.burst_start_rate == pytest.approx(5 / (5 * 10 + 15 * 49), rel=0.05)
+    assert est.dropout_rate < 1e-3
+    est3 = calibrate.estimate_profile(
+        [
+            calibrate.SequenceRecord(
+                rec.uv, rec.uv_true, rec.reported, rec.in_view, rec.depth_rel_error, stride=3
+            )
+        ]
+    )
     assert est3.burst_start_rate == pytest.approx(est.burst_start_rate / 3)
 
 
@@ -153,8 +162,13 @@ def test_bad_input_fails_clearly():
     with pytest.raises(ValueError, match="uv_true"):
         calibrate.SequenceRecord(np.zeros((2, 3, 2)), np.zeros((2, 4, 2)), np.ones((2, 3), bool),
                                  np.ones((2, 3), bool), np.zeros((2, 3)))  # fmt: skip
-    rec = calibrate.SequenceRecord(np.zeros((2, 3, 2)), np.zeros((2, 3, 2)),
-                                   np.zeros((2, 3), bool), np.ones((2, 3), bool), np.zeros((2, 3)))
+    rec = calibrate.SequenceRecord(
+        np.zeros((2, 3, 2)),
+        np.zeros((2, 3, 2)),
+        np.zeros((2, 3), bool),
+        np.ones((2, 3), bool),
+        np.zeros((2, 3)),
+    )
     with pytest.raises(ValueError, match="no reports"):
         calibrate.estimate_profile([rec])
 

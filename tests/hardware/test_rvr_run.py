@@ -34,6 +34,7 @@ def commands(path: Path) -> list[dict]:
     return [json.loads(x) for x in (path / "commands.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_record_identify_servo_on_the_twin(tmp_path):
     """record-translation (T = 8) -> identify from the replay -> servo 10 cm further."""
     p = run(["record-translation", "--name", "rec", "--steps", "8"], tmp_path)

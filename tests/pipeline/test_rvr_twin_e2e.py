@@ -213,6 +213,7 @@ def test_analysis_xfeat_rotref_on_a_short_rotation(sequences):
     sub = frames[::3]  # 13 frames, ~31° apart: per-frame matching does not need small steps
     r = analyse_sequence(sub, "xfeat+rotref", AnalysisConfig(num_refs=12), kind="rotation")
     assert r.active_dof == "rotation" and r.sigma_ratio > 10
-    assert r.cumulative_angle_deg[-1] == pytest.approx(
-        math.degrees(poses[::3][-1, 2] - poses[0, 2]), abs=3.0
-    )
+    # the final pose's heading (modulo a turn) against the twin's
+    true = poses[::3][-1, 2] - poses[0, 2]
+    est = math.radians(r.cumulative_angle_deg[-1])
+    assert abs(math.degrees(wrap_angle(est - true))) < 3.0

@@ -150,8 +150,9 @@ def test_registration_is_recovered_from_edges():
             d[v0 : v0 + bh, u0 : u0 + bw] = z
             c = truth.depth_to_colour(np.array([[u0, v0], [u0 + bw - 1, v0 + bh - 1]]), intr)
             col = tuple(int(x) for x in rng.integers(0, 256, 3))
-            cv2.rectangle(rgb, tuple(np.rint(c[0]).astype(int)), tuple(np.rint(c[1]).astype(int)),
-                          col, -1)  # fmt: skip
+            cv2.rectangle(
+                rgb, tuple(np.rint(c[0]).astype(int)), tuple(np.rint(c[1]).astype(int)), col, -1
+            )
         depths.append(d)
         rgbs.append(rgb)
     reg, info = estimate_depth_registration(rgbs, depths, intr)

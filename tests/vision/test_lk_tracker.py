@@ -11,8 +11,14 @@ from kpservo.vision.trackers import LKTracker, Tracker, make_tracker, seed_point
 
 def _sequence(tex, n=30, deg_per_frame=1.5, shift_per_frame=(0.7, -0.4)):
     h, w = tex.shape[:2]
-    As = [affine(k * deg_per_frame, (w / 2, h / 2),
-                 shift=(k * shift_per_frame[0], k * shift_per_frame[1])) for k in range(n)]  # fmt: skip
+    As = [
+        affine(
+            k * deg_per_frame,
+            (w / 2, h / 2),
+            shift=(k * shift_per_frame[0], k * shift_per_frame[1]),
+        )
+        for k in range(n)
+    ]
     return [warp(tex, A) for A in As], As
 
 

@@ -102,8 +102,9 @@ def test_mutual_nearest_against_brute_force():
     rng = np.random.default_rng(1)
     d = rng.random((30, 25))
     i0, i1, dist = mutual_nearest(d)
-    ref = [(i, j) for i in range(30) for j in range(25)
-           if d[i].argmin() == j and d[:, j].argmin() == i]  # fmt: skip
+    ref = [
+        (i, j) for i in range(30) for j in range(25) if d[i].argmin() == j and d[:, j].argmin() == i
+    ]
     assert list(zip(i0, i1)) == ref
     np.testing.assert_allclose(dist, d[i0, i1])
     i0r, _, _ = mutual_nearest(d, ratio=0.5)

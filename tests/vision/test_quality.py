@@ -19,8 +19,9 @@ INTR = Intrinsics(500.0, 500.0, 320.0, 200.0, 640, 400)
 
 def _scene(n=50, seed=0):
     rng = np.random.default_rng(seed)
-    P = np.column_stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.2, 0.2, n),
-                         rng.uniform(0.8, 1.5, n)])  # fmt: skip
+    P = np.column_stack(
+        [rng.uniform(-0.3, 0.3, n), rng.uniform(-0.2, 0.2, n), rng.uniform(0.8, 1.5, n)]
+    )
     R = Rotation.from_rotvec([0.05, -0.1, 0.2]).as_matrix()
     t = np.array([0.02, -0.01, 0.05])
     return P, R, t

@@ -45,8 +45,9 @@ def test_rotref_recovers_large_rotations(scene, xfeat, angle):
     plain = xfeat.match(img, cur, mask, mask)
     # Inliers of a similarity (4 DoF): hundreds of wrong mutual-NN matches still let an 8-DoF
     # homography collect a dozen chance inliers, which would flatter the plain matcher.
-    plain_inl = ransac_inliers_2d(plain.kpts0, plain.kpts1, model="similarity",
-                                  threshold_px=3.0).sum()  # fmt: skip
+    plain_inl = ransac_inliers_2d(
+        plain.kpts0, plain.kpts1, model="similarity", threshold_px=3.0
+    ).sum()
     rr = RotRefMatcher(xfeat, num_refs=12, ransac_model="similarity")
     ref = rr.set_reference(img, mask)
     res = rr.match(cur, mask)
@@ -67,7 +68,13 @@ def test_references_are_snapped_to_unique_reference_keypoints(scene, xfeat):
     rr = RotRefMatcher(xfeat, num_refs=6, snap_px=3.0)
     ref = rr.set_reference(img, mask)
     assert len(rr.references) == 6 and [r.angle_deg for r in rr.references] == [
-        0, 60, 120, 180, 240, 300]  # fmt: skip
+        0,
+        60,
+        120,
+        180,
+        240,
+        300,
+    ]
     for r in rr.references[1:]:
         assert len(r.ref_index) == len(r.features) > 10
         assert len(np.unique(r.ref_index)) == len(r.ref_index)

@@ -37,5 +37,3 @@ def affine(angle_deg: float, center, shift=(0.0, 0.0), scale: float = 1.0) -> np
 
 def apply(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.asarray(uv, np.float64) @ A[:, :2].T + A[:, 2]
-
-

@@ -7,8 +7,8 @@ import numpy as np
 
 from kpservo.vision.matchers.protocol import (
     Features,
-    Matches,
     MatcherBase,
+    Matches,
     check_mask,
     mask_keep,
     mutual_nearest,

@@ -77,8 +77,13 @@ class Matches:
     @staticmethod
     def empty() -> Matches:
         z = np.zeros(0, np.int64)
-        return Matches(z, z.copy(), np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32),
-                       np.zeros(0, np.float32))  # fmt: skip
+        return Matches(
+            z,
+            z.copy(),
+            np.zeros((0, 2), np.float32),
+            np.zeros((0, 2), np.float32),
+            np.zeros(0, np.float32),
+        )
 
     @staticmethod
     def from_indices(
@@ -90,9 +95,12 @@ class Matches:
 
     def subset(self, keep: np.ndarray) -> Matches:
         return Matches(
-            self.idx0[keep], self.idx1[keep], self.kpts0[keep], self.kpts1[keep],
+            self.idx0[keep],
+            self.idx1[keep],
+            self.kpts0[keep],
+            self.kpts1[keep],
             self.scores[keep],
-        )  # fmt: skip
+        )
 
 
 @runtime_checkable

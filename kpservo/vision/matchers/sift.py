@@ -7,8 +7,8 @@ import numpy as np
 
 from kpservo.vision.matchers.protocol import (
     Features,
-    Matches,
     MatcherBase,
+    Matches,
     check_mask,
     mask_keep,
     to_gray,
@@ -56,8 +56,9 @@ class SiftMatcher(MatcherBase):
         self.flann_trees = int(flann_trees)
         self.flann_checks = int(flann_checks)
         self.seed = int(seed)
-        self._sift = cv2.SIFT_create(nfeatures=self.max_features,
-                                     contrastThreshold=contrast_threshold)  # fmt: skip
+        self._sift = cv2.SIFT_create(
+            nfeatures=self.max_features, contrastThreshold=contrast_threshold
+        )
 
     def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
         gray = to_gray(image)

@@ -15,8 +15,8 @@ import torch
 
 from kpservo.vision.matchers.protocol import (
     Features,
-    Matches,
     MatcherBase,
+    Matches,
     check_image,
     check_mask,
     mask_keep,

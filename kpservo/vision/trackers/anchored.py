@@ -23,6 +23,16 @@ from kpservo.vision.matchers.protocol import to_gray
 from kpservo.vision.trackers.protocol import Tracks, check_points, track_by_steps
 
 
+def _roi(uv: np.ndarray, shape: tuple[int, int], margin: int) -> tuple[int, int, int, int]:
+    """Bounding box (x0, y0, x1, y1) of ``uv`` grown by ``margin``, clipped to the image."""
+    h, w = shape
+    x0 = max(int(np.floor(uv[:, 0].min())) - margin, 0)
+    y0 = max(int(np.floor(uv[:, 1].min())) - margin, 0)
+    x1 = min(int(np.ceil(uv[:, 0].max())) + margin + 1, w)
+    y1 = min(int(np.ceil(uv[:, 1].max())) + margin + 1, h)
+    return x0, y0, x1, y1
+
+
 class AnchoredLKTracker:
     """LK tracking re-anchored to the reference frame every step (no drift).
 
@@ -32,6 +42,9 @@ class AnchoredLKTracker:
         anchor_max_move_px: an anchored position farther than this from the frame-to-frame
             prediction is rejected (the point is lost), pixels.
         ransac_px: homography RANSAC reprojection threshold, pixels.
+        roi_margin_px: both LK passes run on crops around the points grown by this margin
+            (the frame-to-frame motion must stay below it); the warp is computed only there.
+            Cuts the per-step cost ~4× at 640×400 for a body a fifth of the image wide.
     """
 
     name = "lk_anchored"
@@ -44,7 +57,9 @@ class AnchoredLKTracker:
         anchor_win_size: int = 15,
         anchor_max_move_px: float = 3.0,
         ransac_px: float = 2.0,
+        roi_margin_px: int = 48,
     ) -> None:
+        self.roi_margin = int(roi_margin_px)
         self.win = int(win_size)
         self.max_level = int(max_level)
         self.fb_threshold = float(fb_threshold)
@@ -70,9 +85,13 @@ class AnchoredLKTracker:
         uv, vis = self._uv.copy(), self._vis.copy()
         alive = np.flatnonzero(vis)
         if alive.size:
+            x0, y0, x1, y1 = _roi(uv[alive], cur.shape, self.roi_margin)
+            off = np.array([x0, y0], np.float32)
+            a, b = self._prev[y0:y1, x0:x1], cur[y0:y1, x0:x1]
             p0 = uv[alive]
-            p1, st1 = self._lk(self._prev, cur, p0)
-            pb, st2 = self._lk(cur, self._prev, p1)
+            p1, st1 = self._lk(a, b, p0 - off)
+            pb, st2 = self._lk(b, a, p1)
+            p1, pb = p1 + off, pb + off
             fb = np.linalg.norm(pb - p0, axis=1)
             h, w = cur.shape
             inside = (p1[:, 0] >= 2) & (p1[:, 0] <= w - 3) & (p1[:, 1] >= 2) & (p1[:, 1] <= h - 3)
@@ -107,7 +126,6 @@ class AnchoredLKTracker:
         if H is None or not np.all(np.isfinite(H)):
             return uv_pred.copy(), vis.copy()
         h, w = cur.shape
-        warped = cv2.warpPerspective(self._ref, H, (w, h), flags=cv2.INTER_LINEAR)
         # Every point is re-measured against the reference, the lost ones too: a point whose
         # frame-to-frame track broke (occlusion, a fast turn) comes back once the homography
         # predicts it well again.
@@ -120,12 +138,22 @@ class AnchoredLKTracker:
             & (guess[:, 1] >= 2)
             & (guess[:, 1] <= h - 3)
         )
+        sel = inside
+        if not np.any(sel):
+            return uv_pred.copy(), vis.copy()
+        x0, y0, x1, y1 = _roi(guess[sel], cur.shape, self.anchor_win)
+        off = np.array([x0, y0], np.float32)
+        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        warped = cv2.warpPerspective(
+            self._ref, shift @ H, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR
+        )
         p1, st, _ = cv2.calcOpticalFlowPyrLK(
-            warped, cur, start.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
+            warped, np.ascontiguousarray(cur[y0:y1, x0:x1]), (start - off).reshape(-1, 1, 2),
+            (guess - off).reshape(-1, 1, 2).copy(),
             winSize=(self.anchor_win, self.anchor_win), maxLevel=1, criteria=self.criteria,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )  # fmt: skip
-        p1 = p1.reshape(-1, 2)
+        p1 = p1.reshape(-1, 2) + off
         st = st.reshape(-1).astype(bool)
         move = np.linalg.norm(p1 - guess, axis=1)
         good = st & inside & np.isfinite(move) & (move <= self.anchor_max_move)

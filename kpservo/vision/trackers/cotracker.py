@@ -95,8 +95,8 @@ class CoTracker3Tracker:
     Args:
         checkpoint: path to ``scaled_offline.pth``; None = env var, then the torch-hub cache.
         device: torch device; None = CUDA when available.
-        window: frames kept for ``step``.
-        visibility_threshold: the model's visibility output is thresholded in the predictor.
+        window: frames kept for ``step``. (Visibility is the predictor's own thresholded
+            output.)
     """
 
     name = "cotracker3"
@@ -110,8 +110,9 @@ class CoTracker3Tracker:
         ckpt = find_checkpoint(checkpoint)
         predictor = import_cotracker()
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.model = predictor.CoTrackerPredictor(checkpoint=str(ckpt), offline=True, v2=False,
-                                                  window_len=60).to(self.device)  # fmt: skip
+        self.model = predictor.CoTrackerPredictor(
+            checkpoint=str(ckpt), offline=True, v2=False, window_len=60
+        ).to(self.device)
         self.window = int(window)
         self._frames: list[np.ndarray] = []
         self._uv0: np.ndarray | None = None

@@ -130,15 +130,18 @@ class LKTracker:
                 # aligned (from the LK prediction where the round trip passed, else from where
                 # it was), and the alignment's ZNCC decides what is lost.
                 start = np.where(ok[:, None], p1, p0)
-                uv_r, A_r, ncc = self._tmpl.align(cur, alive, start, self._A[alive],
-                                                  self.refine_iters)  # fmt: skip
+                uv_r, A_r, ncc = self._tmpl.align(
+                    cur, alive, start, self._A[alive], self.refine_iters
+                )
                 ok = (
                     np.isfinite(ncc)
                     & (ncc >= self.min_ncc)
                     & (np.linalg.norm(uv_r - start, axis=1) <= self.max_refine_shift)
-                    & (uv_r[:, 0] >= b) & (uv_r[:, 0] <= w - 1 - b)
-                    & (uv_r[:, 1] >= b) & (uv_r[:, 1] <= h - 1 - b)
-                )  # fmt: skip
+                    & (uv_r[:, 0] >= b)
+                    & (uv_r[:, 0] <= w - 1 - b)
+                    & (uv_r[:, 1] >= b)
+                    & (uv_r[:, 1] <= h - 1 - b)
+                )
                 p1 = uv_r
                 self._A[alive[ok]] = A_r[ok]
             self._uv[alive[ok]] = p1[ok]
@@ -186,8 +189,15 @@ class _Templates:
         H = (self.sd_zm.transpose(0, 2, 1) @ self.sd_zm).astype(np.float64)
         self.H_inv = np.linalg.inv(H + 1e-3 * np.eye(6))
 
-    def align(self, image: np.ndarray, idx: np.ndarray, c: np.ndarray, A: np.ndarray,
-              iters: int, min_ncc: float = 0.9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    def align(
+        self,
+        image: np.ndarray,
+        idx: np.ndarray,
+        c: np.ndarray,
+        A: np.ndarray,
+        iters: int,
+        min_ncc: float = 0.9,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Align templates ``idx``: plain least squares first (one constant Hessian per
         template, cheap), then the robust version for those whose ZNCC stays below
         ``min_ncc`` (templates that overlap what does not move with the point)."""

@@ -1,0 +1,5 @@
+- cell.profile=lk_anchored
+- ablation=paper
+- worlds=32
+- engine.num_hypotheses=64
+- engine.servo_steps=100

@@ -1,0 +1,39 @@
+data_dir: ../shared/data/redkitchen-300-349
+depth_scale: 0.001
+first: null
+last: null
+stride: 1
+mode: auto
+chain_min_inliers: 30
+matcher:
+  name: xfeat
+  ratio: 0.85
+  mutual: false
+  max_features: 0
+  top_k: 2048
+depth:
+  method: bilinear
+  window: 5
+  edge_threshold: 0.03
+  min_depth: 0.3
+  max_depth: 4.0
+registration:
+  mode: auto
+  scale: 1.0
+  du: 0.0
+  dv: 0.0
+  num_frames: 5
+ransac:
+  num_hypotheses: 512
+  threshold_m: 0.02
+  lo_iterations: 2
+  min_inliers: 6
+  seed: 0
+refine:
+  enabled: true
+  sigma_px: 1.0
+  depth_k: 0.003
+  iterations: 5
+  huber: 2.0
+baseline: true
+plot: true

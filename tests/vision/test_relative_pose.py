@@ -1,0 +1,77 @@
+"""experiments/relative_pose.py: config schema, the ray-aware refinement, and the acceptance
+on real RGB-D frames (our default vs the plain SIFT baseline run in the same script)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "experiments"))
+rp = pytest.importorskip("relative_pose")
+
+
+def test_config_typos_and_wrong_types_fail():
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import ConfigCompositionException
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(str(REPO / "conf"), version_base="1.3"):
+        cfg = compose("relative_pose", overrides=["data_dir=/x"])
+        conf = OmegaConf.to_object(cfg)
+        assert isinstance(conf, rp.RelativePoseConf) and conf.matcher.name == "xfeat"
+        with pytest.raises(ConfigCompositionException):
+            compose("relative_pose", overrides=["data_dir=/x", "ransac.thresold_m=0.1"])
+        with pytest.raises(ConfigCompositionException):
+            compose("relative_pose", overrides=["data_dir=/x", "stride=two"])
+
+
+def test_ray_refinement_beats_kabsch_under_depth_noise():
+    """Points with depth noise ∝ z² along the rays: the ray-aware fit recovers the pose better
+    than the isotropic least-squares fit it starts from."""
+    rng = np.random.default_rng(0)
+    n = 200
+    uv = rng.uniform([0, 0], [640, 480], (n, 2))
+    z = rng.uniform(0.8, 3.5, n)
+    fx, cx, cy = 525.0, 320.0, 240.0
+    P = np.column_stack([(uv[:, 0] - cx) / fx * z, (uv[:, 1] - cy) / fx * z, z])
+    R = Rotation.from_rotvec([0.02, 0.06, -0.01]).as_matrix()
+    t = np.array([0.1, -0.02, 0.15])
+    Q = P @ R.T + t
+
+    def noisy(X):
+        ray = X / np.linalg.norm(X, axis=1, keepdims=True)
+        return X + ray * (0.006 * X[:, 2:3] ** 2) * rng.standard_normal((len(X), 1))
+
+    Pn, Qn = noisy(P), noisy(Q)
+    # Isotropic least squares (Kabsch, float64 reference).
+    mp, mq = Pn.mean(0), Qn.mean(0)
+    U, _, Vt = np.linalg.svd((Pn - mp).T @ (Qn - mq))
+    S = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+    Rk = Vt.T @ S @ U.T
+    T0 = np.eye(4)
+    T0[:3, :3], T0[:3, 3] = Rk, mq - Rk @ mp
+    conf = rp.RefineConf(sigma_px=0.5, depth_k=0.006)
+    T1 = rp.refine_pose_ray(T0, Pn, Qn, fx, conf)
+    Tgt = np.eye(4)
+    Tgt[:3, :3], Tgt[:3, 3] = R, t
+    e0, e1 = rp.pose_errors(T0, Tgt), rp.pose_errors(T1, Tgt)
+    assert e1[0] < 0.7 * e0[0] and e1[1] < 0.7 * e0[1], (e0, e1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "window", [{"last": 324, "stride": 2}, {"first": 325, "stride": 2}], ids=["300-324", "325-349"]
+)
+def test_default_beats_the_baseline_on_redkitchen(redkitchen_dir, tmp_path, window):
+    conf = rp.RelativePoseConf(data_dir=str(redkitchen_dir), plot=False, **window)
+    m = rp.run_experiment(conf, tmp_path)
+    assert m["failed_frames"] == 0
+    assert m["ratio_to_baseline"]["rotation_median"] <= 0.75, m["ratio_to_baseline"]
+    assert m["ratio_to_baseline"]["translation_median"] <= 0.75, m["ratio_to_baseline"]
+    for name in ("metrics.json", "per_frame.csv"):
+        assert (tmp_path / name).is_file()
