@@ -199,6 +199,11 @@ def main() -> None:
     ap.add_argument("--same-worlds", type=int, default=0,
                     help="keypoint-level worlds per pixel seed with that seed's plane fixed "
                          "(0: skip; one compile per seed)")  # fmt: skip
+    ap.add_argument(
+        "--same-seeds",
+        default="",
+        help="comma-separated pixel seeds for --same-worlds (default: all)",
+    )
     ap.add_argument("--profile", default="lk_anchored", help="conf/profile/<name>.yaml")
     ap.add_argument(
         "--num-keypoints",
@@ -232,7 +237,10 @@ def main() -> None:
     if args.same_worlds > 0:
         from kpservo.sim.tshape import TShapeConfig
 
+        chosen = {int(x) for x in args.same_seeds.split(",") if x.strip()}
         for r in pixel:
+            if chosen and r["seed"] not in chosen:
+                continue
             tilt, az, yaw = (
                 math.degrees(a) for a in TShapeConfig(seed=r["seed"], **WORLD_KW).plane_angles_rad()
             )
@@ -240,7 +248,10 @@ def main() -> None:
                 {"tilt_deg": tilt, "azimuth_deg": az, "yaw_deg": yaw},
                 num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses,
             )  # fmt: skip
-            same.append({"seed": r["seed"], **keypoint_rates(c, profile, args.same_worlds, 11)})
+            kp = keypoint_rates(c, profile, args.same_worlds, 11)
+            same.append({"seed": r["seed"], "pixel_success": bool(r["success"]),
+                         "pixel_dims": r["dims"], **kp})  # fmt: skip
+            print(f"same plane as pixel seed {r['seed']}: {kp}", flush=True)
     n_pix = len(pixel)
     k_dims = sum(bool(r["dims_correct"]) for r in pixel)
     k_succ = sum(bool(r["success"]) for r in pixel)
@@ -267,11 +278,18 @@ def main() -> None:
         "machine": {"processor": platform.processor(), "machine": platform.machine()},
     }
     if same:
+        # Pooled over the chosen planes, against the pixel runs on those same planes.
+        seeds_same = {r["seed"] for r in same}
+        pix_same = [r for r in pixel if r["seed"] in seeds_same]
         ks = sum(r["success"] for r in same)
         ns = sum(r["n"] for r in same)
         kd = sum(r["dims_correct"] for r in same)
-        result["dims_correct_same_worlds"] = compare(k_dims, n_pix, kd, ns)
-        result["success_same_worlds"] = compare(k_succ, n_pix, ks, ns)
+        result["dims_correct_same_worlds"] = compare(
+            sum(bool(r["dims_correct"]) for r in pix_same), len(pix_same), kd, ns
+        )
+        result["success_same_worlds"] = compare(
+            sum(bool(r["success"]) for r in pix_same), len(pix_same), ks, ns
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=float))
     print(format_table(result))

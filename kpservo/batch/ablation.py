@@ -600,10 +600,22 @@ def make_plots(rows: list[dict], out_dir: Path) -> list[Path]:
         fig.tight_layout()
         written.append(_save(fig, out_dir / "success_vs_noise.png"))
     if "gains" in vary:
-        fig, ax = plt.subplots(figsize=(4.5, 3.6))
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
         line_plot(ax, rows, "gains", categorical=True)
         ax.set_xlabel("gain set" + (f" (pooled over {noise})" if noise else ""))
         ax.legend(fontsize=8)
+        gains = sorted({r["gains"] for r in rows})
+        for i, prof in enumerate(profiles):
+            ys = []
+            for g in gains:
+                med = [r["median_steps"] for r in rows if r["profile"] == prof
+                       and r["gains"] == g and not math.isnan(r["median_steps"])]  # fmt: skip
+                ys.append(float(np.mean(med)) if med else float("nan"))
+            ax2.plot(range(len(gains)), ys, marker="o", color=f"C{i}", label=prof)
+        ax2.set_xticks(range(len(gains)), gains)
+        ax2.set_xlabel("gain set")
+        ax2.set_ylabel("steps to converge (mean of cell medians)")
+        ax2.grid(alpha=0.3)
         fig.tight_layout()
         written.append(_save(fig, out_dir / "success_vs_gains.png"))
     if len(profiles) > 1:

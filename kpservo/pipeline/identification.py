@@ -121,7 +121,9 @@ class Identification:
         fit: diagnostics of the M fit (cond, residual_rms, rank, ok as Python values).
         dt: control interval, seconds.
         reference: I_0 (rgb, depth, intrinsics) the poses are relative to.
-        body_mask: (H, W) bool, where the body is in I_0 (matching is restricted to it).
+        body_mask: (H, W) bool, the body's interior in I_0: its silhouette eroded by
+            ``edge_margin_px`` (re-identification detects I_0 features only there, so that no
+            matched keypoint sits on the outline, where depth mixes body and background).
         motion_mask: (H, W) bool, everywhere the body went during the excitation.
         uv0: (N, 2) the moving keypoints in I_0. P0: (N, 3) their 3-D positions, valid0 (N,).
         commands: (T, m) the excitation. rotations (T+1, 3, 3), translations (T+1, 3),
@@ -397,7 +399,7 @@ def identify_from_frames(
         "num_samples": int(fit.num_samples),
     }
     union = motion_union(images)
-    body0 = _body_mask(frames[0], moving.uv0)
+    body0 = _interior_or_hull(images, moving.uv0, cfg.edge_margin_px)
     return Identification(
         space=space,
         M=np.asarray(fit.M, np.float64),
@@ -447,11 +449,24 @@ def silhouette_interior(images: Sequence[np.ndarray], margin_px: int) -> np.ndar
     return cv2.erode(filled, k).astype(bool)
 
 
-def _body_mask(frame: RGBDFrame, uv: np.ndarray, dilate_px: int = 12) -> np.ndarray:
+def _interior_or_hull(images, uv0: np.ndarray, margin_px: int) -> np.ndarray:
+    """The eroded silhouette of the body in I_0, or (when that misses most of the body's
+    keypoints, e.g. a body whose colours match the background) their dilated convex hull."""
+    if margin_px > 0:
+        interior = silhouette_interior(images, margin_px)
+        h, w = interior.shape
+        j = np.clip(np.rint(uv0[:, 0]).astype(int), 0, w - 1)
+        i = np.clip(np.rint(uv0[:, 1]).astype(int), 0, h - 1)
+        if interior[i, j].mean() >= 0.5:
+            return interior
+    return _body_mask(images[0], uv0)
+
+
+def _body_mask(image: np.ndarray, uv: np.ndarray, dilate_px: int = 12) -> np.ndarray:
     """The body's region in I_0: convex hull of its moving keypoints, dilated."""
     import cv2
 
-    h, w = frame.depth.shape
+    h, w = image.shape[:2]
     mask = np.zeros((h, w), np.uint8)
     if uv.shape[0] >= 3:
         hull = cv2.convexHull(np.round(uv).astype(np.int32).reshape(-1, 1, 2))

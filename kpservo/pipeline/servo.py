@@ -24,6 +24,7 @@ from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.vision.camera import RGBDFrame, frame_points
 from kpservo.vision.matchers import make_matcher
 from kpservo.vision.trackers import make_tracker
+from kpservo.vision.trackers.anchored import AnchoredLKTracker
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +77,9 @@ class ServoConfig:
         estimator: RANSAC-KU settings.
         controller: PD settings.
         q_filter_alpha: exponential smoothing of the measured q in [0, 1) (0 = off).
+        dense_acquisition: re-find the identification's dense keypoints when matching goal,
+            start and re-acquisition frames (see ``Servo.acquire``); False = sparse matches only.
+        dense_min_inliers: fewest RANSAC inliers for a dense acquisition to be used.
         max_reacquire: consecutive failed re-acquisitions before the loop gives up.
         max_frame_age_s: a frame older than this (vs the source clock of the previous
             frame + dt) is not trusted.
@@ -88,6 +92,8 @@ class ServoConfig:
     estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
     q_filter_alpha: float = 0.0
+    dense_acquisition: bool = True
+    dense_min_inliers: int = 30
     max_reacquire: int = 3
     max_frame_age_s: float = float("inf")
     seed: int = 0
@@ -105,15 +111,20 @@ class Acquisition:
 
     Attributes:
         uv: (N', 2) pixels in the frame. P0: (N', 3) the same points in I_0, metres.
+        ref_uv: (N', 2) their pixels in I_0 (trackers anchor to I_0 through them).
         estimate: the pose of the frame relative to I_0. q: (6,) its configuration.
-        num_matches: matches before RANSAC.
+        num_matches: feature matches before RANSAC.
+        dense: True when the identification's dense keypoints were re-found (see
+            ``Servo.acquire``), False for the matcher's sparse correspondences.
     """
 
     uv: np.ndarray
     P0: np.ndarray
+    ref_uv: np.ndarray
     estimate: PoseEstimate
     q: np.ndarray
     num_matches: int
+    dense: bool = False
 
 
 @dataclasses.dataclass
@@ -196,19 +207,66 @@ class Servo:
     # ---- re-identification ------------------------------------------------------------------
 
     def acquire(self, frame: RGBDFrame) -> Acquisition | None:
-        """Match I_0 (inside the body mask) to ``frame``; RANSAC-KU; S' = the inliers."""
+        """Re-identify the body in ``frame`` against I_0 -> S' with its I_0 points, or None.
+
+        Matches features of I_0 (inside the body mask) with the frame, then, where a homography
+        explains the matches (a planar or nearly planar visible face), re-finds the
+        identification's own dense keypoints: I_0 is warped by that homography and every
+        keypoint is aligned against it by LK (``AnchoredLKTracker.refine_against_reference``).
+        That gives hundreds of sub-pixel correspondences with the well-averaged P_0 of the
+        identification instead of tens of detector keypoints (whose localisation limits q* and
+        q'_1 to about a degree). Falls back to the sparse matches when that fails.
+        """
         feats = self.matcher.detect(frame.rgb, None)
         matches = self.matcher.match_features(self._ref_features, feats)
         if len(matches) < 3:
             return None
+        dense = self._acquire_dense(frame, matches) if self.cfg.dense_acquisition else None
+        if dense is not None:
+            return dense
         P0, v0 = frame_points(self.ident.reference, matches.kpts0, **self._ref_depth_kw)
         P1, v1 = frame_points(frame, matches.kpts1, **self._ref_depth_kw)
         est = self.estimator(P0, P1, v0 & v1)
         if not est.ok:
             return None
         keep = est.inliers
-        q = self.config_of(est)
-        return Acquisition(matches.kpts1[keep], P0[keep], est, q, len(matches))
+        return Acquisition(
+            matches.kpts1[keep], P0[keep], matches.kpts0[keep], est, self.config_of(est),
+            len(matches),
+        )  # fmt: skip
+
+    def _acquire_dense(self, frame: RGBDFrame, matches) -> Acquisition | None:
+        import cv2
+
+        ident = self.ident
+        if len(matches) < 8 or ident.uv0.shape[0] < 8:
+            return None
+        H, inl = cv2.findHomography(
+            matches.kpts0.astype(np.float64), matches.kpts1.astype(np.float64), cv2.RANSAC, 3.0
+        )
+        if H is None or int(inl.sum()) < 8:
+            return None
+        ok0 = ident.valid0
+        ref_uv, P0 = ident.uv0[ok0], ident.P0[ok0]
+        aligner = AnchoredLKTracker(anchor_max_move_px=8.0)
+        aligner.reset(ident.reference.rgb, ref_uv)
+        uv, found = aligner.refine_against_reference(H, frame.rgb)
+        if found.sum() < 8:
+            return None
+        # once more, from the homography of the aligned points, with the usual tight gate
+        H2, _ = cv2.findHomography(
+            ref_uv[found].astype(np.float64), uv[found].astype(np.float64), cv2.RANSAC, 1.0
+        )
+        if H2 is not None:
+            aligner.anchor_max_move = 2.0
+            uv, found = aligner.refine_against_reference(H2, frame.rgb)
+        P1, v1 = frame_points(frame, uv, **self._ref_depth_kw)
+        est = self.estimator(P0, P1, v1 & found)
+        if not est.ok or est.num_inliers < max(8, self.cfg.dense_min_inliers):
+            return None
+        keep = est.inliers
+        return Acquisition(uv[keep], P0[keep], ref_uv[keep], est, self.config_of(est),
+                           len(matches), dense=True)  # fmt: skip
 
     def config_of(self, est: PoseEstimate) -> np.ndarray:
         return np.asarray(
@@ -258,7 +316,7 @@ class Servo:
             actuator.stop()
             return ServoResult("lost: start image could not be matched to I_0", False, 0, q_goal,
                                np.full(6, np.nan), {k: np.asarray(v) for k, v in log.items()})  # fmt: skip
-        tracker.reset(frame.rgb, acq.uv)
+        self._start_tracker(tracker, frame, acq)
         P0 = acq.P0
         q = acq.q.copy()
         q_start = q.copy()
@@ -292,7 +350,8 @@ class Servo:
                             log, q, np.zeros_like(u), info, est, False, t_step, t_cap, truth
                         )
                         continue
-                    tracker.reset(frame.rgb, acq.uv)
+                    tracker = make_tracker(cfg.tracker)
+                    self._start_tracker(tracker, frame, acq)
                     P0, est, reacquired = acq.P0, acq.estimate, True
                 failures = 0
                 q_new = self.config_of(est)
@@ -310,6 +369,14 @@ class Servo:
             actuator.stop()
         arrays = {key: np.asarray(v, np.float64) for key, v in log.items()}
         return ServoResult(status, converged, k, q_goal, q_start, arrays)
+
+    def _start_tracker(self, tracker, frame: RGBDFrame, acq: Acquisition) -> None:
+        """Anchor the tracker to I_0 where it can (no drift over the run), else to ``frame``."""
+        if hasattr(tracker, "reset_anchored"):
+            visible = np.ones(acq.uv.shape[0], bool)
+            tracker.reset_anchored(self.ident.reference.rgb, acq.ref_uv, frame.rgb, acq.uv, visible)
+        else:
+            tracker.reset(frame.rgb, acq.uv)
 
     @staticmethod
     def _record(log, q, u, info, est, reacquired, t_step, t_cap, truth) -> None:

@@ -107,6 +107,38 @@ class AnchoredLKTracker:
         self._uv = self._uv_ref.copy()
         self._vis = np.ones(self._uv.shape[0], bool)
 
+    def reset_anchored(
+        self,
+        ref_image: np.ndarray,
+        ref_uv: np.ndarray,
+        image: np.ndarray,
+        uv: np.ndarray,
+        visible: np.ndarray,
+    ) -> None:
+        """Anchor to ``ref_image``/``ref_uv`` (e.g. the reference I_0 and its keypoints) while
+        tracking on from ``image``, where the same points are at ``uv`` (``visible`` (N,) bool):
+        tracks then never drift from the reference's texture however long the run."""
+        self._ref = to_gray(ref_image)
+        self._uv_ref = check_points(ref_uv).copy()
+        self._prev = to_gray(image)
+        self._uv = check_points(uv).copy()
+        self._vis = np.asarray(visible, bool).copy()
+        if self._vis.shape != (self._uv.shape[0],) or self._uv.shape != self._uv_ref.shape:
+            raise ValueError("ref_uv, uv and visible must describe the same N points")
+
+    def refine_against_reference(
+        self, H: np.ndarray, image: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where the reference points are in ``image``, given a homography ``H`` (ref → image)
+        that predicts them to within a few pixels (e.g. from matched features): the anchoring
+        pass alone. -> (uv (N, 2), found (N,) bool)."""
+        if self._ref is None:
+            raise RuntimeError("reset before refine_against_reference")
+        cur = to_gray(image)
+        start = cv2.perspectiveTransform(self._uv_ref.reshape(-1, 1, 2).astype(np.float64), H)
+        start = start.reshape(-1, 2).astype(np.float32)
+        return self._anchor(cur, H, start, np.zeros(len(start), bool), start)
+
     def step(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._ref is None:
             raise RuntimeError("AnchoredLKTracker.step called before reset")
@@ -125,12 +157,19 @@ class AnchoredLKTracker:
         )  # fmt: skip
         if H is None or not np.all(np.isfinite(H)):
             return uv_pred.copy(), vis.copy()
-        h, w = cur.shape
         # Every point is re-measured against the reference, the lost ones too: a point whose
         # frame-to-frame track broke (occlusion, a fast turn) comes back once the homography
         # predicts it well again.
         start = cv2.perspectiveTransform(self._uv_ref.reshape(-1, 1, 2).astype(np.float64), H)
         start = start.reshape(-1, 2).astype(np.float32)
+        uv, vis = self._anchor(cur, H, start, vis, uv_pred)
+        self._uv, self._vis = uv, vis  # the next frame-to-frame pass starts anchored
+        return uv.copy(), vis.copy()
+
+    def _anchor(self, cur, H, start, vis, uv_pred):
+        """LK from the reference warped by H to ``cur``; guesses: uv_pred where vis, else the
+        warped position ``start``. -> (uv, found)."""
+        h, w = cur.shape
         guess = np.where(vis[:, None], uv_pred, start).astype(np.float32)
         inside = (
             (guess[:, 0] >= 2)
@@ -138,10 +177,9 @@ class AnchoredLKTracker:
             & (guess[:, 1] >= 2)
             & (guess[:, 1] <= h - 3)
         )
-        sel = inside
-        if not np.any(sel):
-            return uv_pred.copy(), vis.copy()
-        x0, y0, x1, y1 = _roi(guess[sel], cur.shape, self.anchor_win)
+        if not np.any(inside):
+            return uv_pred.copy(), np.zeros_like(vis)
+        x0, y0, x1, y1 = _roi(guess[inside], cur.shape, self.anchor_win)
         off = np.array([x0, y0], np.float32)
         shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
         warped = cv2.warpPerspective(
@@ -158,9 +196,7 @@ class AnchoredLKTracker:
         move = np.linalg.norm(p1 - guess, axis=1)
         good = st & inside & np.isfinite(move) & (move <= self.anchor_max_move)
         uv = np.where(good[:, None], p1, uv_pred).astype(np.float32)
-        vis = good
-        self._uv, self._vis = uv, vis  # the next frame-to-frame pass starts anchored
-        return uv.copy(), vis.copy()
+        return uv, good
 
     def track(self, images: Iterable[np.ndarray], uv0: np.ndarray) -> Tracks:
         return track_by_steps(self, images, uv0)
