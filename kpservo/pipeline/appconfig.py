@@ -85,6 +85,7 @@ class EstimatorConf:
     refine: str = "ray"  # "ray" (covariance-weighted Gauss–Newton) or "none" (plain KU)
     depth_sigma_rel: float = 0.02  # depth σ/z assumed by the refinement
     pixel_sigma_px: float = 0.5  # keypoint σ assumed by the refinement
+    max_refine_deg: float = 1.5  # refined pose kept only if it turns RANSAC's by less than this
 
     def build(self) -> PoseEstimatorConfig:
         return PoseEstimatorConfig(**dataclasses.asdict(self))

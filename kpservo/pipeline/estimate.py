@@ -32,6 +32,8 @@ class PoseEstimatorConfig:
             kpservo.geometry.refine) or "none" (plain KU on the inliers, the paper's baseline).
         depth_sigma_rel: depth noise σ/z assumed by the ray-aware refinement.
         pixel_sigma_px: keypoint noise σ assumed by the ray-aware refinement, pixels.
+        max_refine_deg: the refined pose is kept only if it turns the RANSAC pose by less
+            than this (and does not raise the plain inlier RMS by more than 25 %).
     """
 
     num_hypotheses: int = 256
@@ -40,6 +42,7 @@ class PoseEstimatorConfig:
     refine: str = "ray"
     depth_sigma_rel: float = 0.02
     pixel_sigma_px: float = 0.5
+    max_refine_deg: float = 1.5
 
     def __post_init__(self) -> None:
         if self.num_hypotheses < 1:
@@ -103,7 +106,24 @@ def _estimate(key, P0, P, valid, uv0, uv, intr, cfg: PoseEstimatorConfig):
             pixel_sigma=cfg.pixel_sigma_px,
             focal_px=0.5 * (intr[0] + intr[1]),
         )
-        pose = refine_pose_ray_aware(P0, P, res.inliers & valid, pose, noise)
+        refined = refine_pose_ray_aware(P0, P, res.inliers & valid, pose, noise)
+        # Guard: the weighted optimum trusts lateral residuals ~25× more than depth ones, so a
+        # step that tilts a near-planar point set costs it little; on rare frames (1 in ~20
+        # sequences here) Gauss–Newton walked 10° away. Keep the refined pose only if its plain
+        # inlier RMS stays within 25 % of RANSAC's (genuine refinements change it by a few %).
+        use = res.inliers & valid
+        w = use.astype(P.dtype)
+
+        def rms(T):
+            r = jnp.sum((P - (P0 @ T.R.T + T.t)) ** 2, axis=1)
+            return jnp.sqrt(jnp.sum(w * r) / jnp.maximum(jnp.sum(w), 1.0))
+
+        # ...and only if it turned the pose by less than max_refine_deg: plain KU is already
+        # within ~1° (p90) here, so a larger turn is the refinement wandering, not correcting.
+        cos_turn = 0.5 * (jnp.sum(refined.R * pose.R) - 1.0)
+        small_turn = cos_turn >= jnp.cos(jnp.deg2rad(cfg.max_refine_deg))
+        keep = (rms(refined) <= 1.25 * rms(pose) + 1e-4) & small_turn
+        pose = Pose(jnp.where(keep, refined.R, pose.R), jnp.where(keep, refined.t, pose.t))
     ok = res.ok & (res.num_inliers >= cfg.min_inliers)
     return pose, res.inliers, res.num_inliers, res.rms, ok
 
