@@ -108,7 +108,7 @@ def main() -> None:
     ap.add_argument("--keypoints", type=int, default=300)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--tracker", default="lk_anchored", help="lk_anchored (the pipeline default) | lk")
+    ap.add_argument("--tracker", default="lk_anchored", help="lk_anchored (default) | lk")
     ap.add_argument(
         "--no-lk-refine",
         action="store_true",

@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from kpservo.pipeline.estimate import PoseEstimatorConfig  # noqa: E402
 from kpservo.pipeline.identification import IdentificationConfig  # noqa: E402
 from kpservo.pipeline.servo import ServoConfig  # noqa: E402
-from kpservo.pipeline.estimate import PoseEstimatorConfig  # noqa: E402
 from kpservo.pipeline.tshape_run import run_tshape  # noqa: E402
 from kpservo.sim.tshape import TShapeConfig  # noqa: E402
 

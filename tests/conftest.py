@@ -19,6 +19,7 @@ def redkitchen_dir() -> Path:
     """The real RGB-D frames beside the checkout (non-commercial licence, never copied in)."""
     if not REDKITCHEN.is_dir():
         pytest.skip(
-            f"real RGB-D frames not found at {REDKITCHEN} (../shared/data is only beside the dev checkout and in CI)"
+            f"real RGB-D frames not found at {REDKITCHEN} "
+            "(../shared/data is only beside the dev checkout and in CI)"
         )
     return REDKITCHEN

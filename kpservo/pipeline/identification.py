@@ -200,7 +200,8 @@ class Identification:
             raise ValueError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
         if header.get("version") != VERSION:
             raise ValueError(
-                f"{path}: version {header.get('version')} not supported (this build reads {VERSION})"
+                f"{path}: version {header.get('version')} not supported "
+                f"(this build reads {VERSION})"
             )
         if header.get("checksum") != _checksum(data):
             raise ValueError(f"{path}: checksum mismatch (file corrupt or edited)")

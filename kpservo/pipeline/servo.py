@@ -314,8 +314,9 @@ class Servo:
         acq = self.acquire(frame)
         if acq is None:
             actuator.stop()
-            return ServoResult("lost: start image could not be matched to I_0", False, 0, q_goal,
-                               np.full(6, np.nan), {k: np.asarray(v) for k, v in log.items()})  # fmt: skip
+            empty = {k: np.asarray(v) for k, v in log.items()}
+            reason = "lost: start image could not be matched to I_0"
+            return ServoResult(reason, False, 0, q_goal, np.full(6, np.nan), empty)
         self._start_tracker(tracker, frame, acq)
         P0 = acq.P0
         q = acq.q.copy()
@@ -415,7 +416,7 @@ def run_gt_servo(
     q_start = q.copy()
     status, converged, k = "max_steps", False, 0
     try:
-        for k in range(1, cfg.max_steps + 1):
+        for k in range(1, cfg.max_steps + 1):  # noqa: B007 (k is the step count returned)
             u, info = ctl(q, q_goal)
             actuator.apply(u, ident.dt)
             q = true_config()

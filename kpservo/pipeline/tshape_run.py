@@ -110,10 +110,12 @@ def run_tshape(
         if identification is None:
             commands = explore(world_cfg.seed, world.joint_range, np.zeros(3), explore_cfg)
 
-            def on_frame(frame, u, _k=[0]):
+            counter = [0]
+
+            def on_frame(frame, u):
                 if logger is not None:
-                    logger.frame("ident_step", _k[0], frame)
-                _k[0] += 1
+                    logger.frame("ident_step", counter[0], frame)
+                counter[0] += 1
 
             ident, _ = run_identification(
                 world, world, commands, world_cfg.dt_s, ident_cfg,

@@ -14,7 +14,7 @@ WORLD = dict(fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
 
 @pytest.fixture(scope="session")
 def tshape_identification():
-    """(world config, Identification, frames, T_ref) from the default 120-step excitation, seed 3."""
+    """(world config, Identification, frames, T_ref): default 120-step excitation, seed 3."""
     cfg = TShapeConfig(seed=3, **WORLD)
     with TShapeWorld(cfg) as world:
         world.reset(qpos=np.zeros(3))
