@@ -290,6 +290,12 @@ def main() -> None:
         result["success_same_worlds"] = compare(
             sum(bool(r["success"]) for r in pix_same), len(pix_same), ks, ns
         )
+        if args.same_seeds:
+            result["same_worlds_note"] = (
+                f"planes of pixel seeds {sorted(seeds_same)} only, chosen by hand (e.g. the "
+                "pixel-level failures, to ask whether a failure belongs to the plane): a "
+                "diagnosis, not an unbiased agreement test"
+            )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=float))
     print(format_table(result))
@@ -311,6 +317,8 @@ def format_table(r: dict) -> str:
                 f"| {name} | {fmt(c['pixel'])} | {fmt(c['keypoint'])} | {c['fisher_p']:.2f} | "
                 f"{'yes' if c['agree'] else 'NO'} |"
             )
+    if "same_worlds_note" in r:
+        lines.append(f"(*_same_worlds: {r['same_worlds_note']})")
     return "\n".join(lines)
 
 

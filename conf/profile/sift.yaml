@@ -2,7 +2,7 @@
 # command: python scripts/calibrate_profiles.py
 # date: 2026-12-13; T-shape world, fovy 35 deg, slides +-8 cm, hinge +-120 deg, 2 % iid depth noise, 5x5 median depth sampling
 # samples: 3 sequences (seeds 100..102), 60 scored frames (every 3 steps), 5180 point-frames in view, 3535 reports (132 outliers > 3 px), 59 reports/frame
-# pixel bias -0.016, +0.040 px; inlier p90 0.40 px; bursts 295 (mean 4.1 scored frames)
+# pixel bias -0.016, +0.040 px; inlier p90 0.40 px; runs of >= 2 missing frames 295 (mean 4.1 scored frames)
 # Fields: kpservo.sim.observe.TrackerProfile (loaded by kpservo.batch.ablation).
 pixel_sigma_px: 0.139197
 depth_sigma_rel: 0.00513561

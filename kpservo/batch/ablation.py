@@ -570,8 +570,8 @@ def make_plots(rows: list[dict], out_dir: Path) -> list[Path]:
                 p, l_, h_, _ = _pool(rs)
                 xs.append(json.loads(g[0]))
                 ys.append(p)
-                lo.append(p - l_)
-                hi.append(h_ - p)
+                lo.append(max(p - l_, 0.0))  # rounding can put a bound a hair past p
+                hi.append(max(h_ - p, 0.0))
             order = sorted(range(len(xs)), key=lambda i: _sort_key(xs[i]))
             xs = [xs[i] for i in order]
             xv = list(range(len(xs))) if categorical else xs
@@ -622,7 +622,7 @@ def make_plots(rows: list[dict], out_dir: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(1.2 * len(profiles) + 2, 3.6))
         for i, prof in enumerate(profiles):
             p, lo, hi, n = _pool([r for r in rows if r["profile"] == prof])
-            ax.bar(i, p, yerr=[[p - lo], [hi - p]], capsize=4, color=f"C{i}")
+            ax.bar(i, p, yerr=[[max(p - lo, 0.0)], [max(hi - p, 0.0)]], capsize=4, color=f"C{i}")
         ax.set_xticks(range(len(profiles)), profiles)
         ax.set_ylim(0, 1.03)
         ax.set_ylabel("success rate (pooled)")

@@ -70,6 +70,10 @@ class IdentificationConfig:
         depth: depth sampling at keypoints.
         estimator: RANSAC-KU settings.
         ratio_threshold: σ_d/σ_{d+1} rank threshold (paper: 10).
+        noise_floor_t_m, noise_floor_r_rad: RMS amplitude below which a principal direction
+            counts as noise (see discover_config_space). The rotation floor is 1.15° here, twice
+            the core's default, because the out-of-plane tilt of poses from 2 % depth noise
+            reaches 0.6° RMS on some planes; 3° RMS motion is still found.
         translation_origin: "pivot" (pivot-compensated translations) or "raw" (paper's KU t).
         robust_fit: fit M with a Huber loss (IRLS) instead of plain least squares.
         seed: base of the RANSAC keys.
@@ -84,6 +88,8 @@ class IdentificationConfig:
     depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
     estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
     ratio_threshold: float = 10.0
+    noise_floor_t_m: float = 5e-3
+    noise_floor_r_rad: float = 0.02
     translation_origin: str = "pivot"
     robust_fit: bool = False
     seed: int = 0
@@ -378,6 +384,8 @@ def identify_from_frames(
         jnp.asarray(R),
         jnp.asarray(t),
         ratio_threshold=cfg.ratio_threshold,
+        noise_floor_t=cfg.noise_floor_t_m,
+        noise_floor_r=cfg.noise_floor_r_rad,
         translation_origin=cfg.translation_origin,
         ref_centroid=jnp.asarray(centroid),
         valid=jnp.asarray(ok),

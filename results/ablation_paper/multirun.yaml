@@ -2,7 +2,7 @@ hydra:
   run:
     dir: outputs/ablate/${name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
-    dir: results/ablation_paper
+    dir: outputs/ablation_paper64
     subdir: ${hydra.job.num}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
@@ -124,16 +124,15 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.sweep.dir=results/ablation_paper
+    - hydra.sweep.dir=outputs/ablation_paper64
     task:
     - ablation=paper
-    - worlds=32
-    - engine.num_hypotheses=64
-    - engine.servo_steps=100
+    - worlds=64
+    - engine.servo_steps=120
   job:
     name: ablate
     chdir: false
-    override_dirname: ablation=paper,engine.num_hypotheses=64,engine.servo_steps=100,worlds=32
+    override_dirname: ablation=paper,engine.servo_steps=120,worlds=64
     id: ???
     num: ???
     config_name: ablate
@@ -172,7 +171,7 @@ hydra:
       hydra/output: default
   verbose: false
 name: paper
-worlds: 32
+worlds: 64
 seed: 0
 max_batch: 1024
 world:
@@ -184,9 +183,9 @@ world:
   substeps: 10
 engine:
   num_keypoints: 128
-  num_hypotheses: 64
+  num_hypotheses: 128
   ident_steps: 120
-  servo_steps: 100
+  servo_steps: 120
   ransac_min_inliers: 6
   ident_init_fraction: 0.25
   servo_range_fraction: 0.5

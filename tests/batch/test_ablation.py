@@ -143,7 +143,7 @@ def _fake_sweep(tmp_path: Path) -> Path:
         rows = []
         for s in (0.5, 1.0, 2.0):
             for g, (kp, kd) in (("paper", (0.2, 0.3)), ("soft", (0.1, 0.2))):
-                k = int(40 - 10 * s - 5 * j)
+                k = int(np.clip(50 - 25 * s - 5 * j, 0, 40))  # includes 0 successes
                 rows.append({
                     "profile": prof, "pixel_noise_scale": 1.0, "pixel_sigma_px": s,
                     "depth_sigma_rel": None, "outlier_rate": None, "dropout_rate": None,

@@ -1,5 +1,4 @@
 - cell.profile=xfeat
 - ablation=paper
-- worlds=32
-- engine.num_hypotheses=64
-- engine.servo_steps=100
+- worlds=64
+- engine.servo_steps=120

@@ -1,5 +1,5 @@
 name: paper
-worlds: 32
+worlds: 64
 seed: 0
 max_batch: 1024
 world:
@@ -11,9 +11,9 @@ world:
   substeps: 10
 engine:
   num_keypoints: 128
-  num_hypotheses: 64
+  num_hypotheses: 128
   ident_steps: 120
-  servo_steps: 100
+  servo_steps: 120
   ransac_min_inliers: 6
   ident_init_fraction: 0.25
   servo_range_fraction: 0.5

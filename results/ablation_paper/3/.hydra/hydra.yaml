@@ -2,7 +2,7 @@ hydra:
   run:
     dir: outputs/ablate/${name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
-    dir: results/ablation_paper
+    dir: outputs/ablation_paper64
     subdir: ${hydra.job.num}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
@@ -124,17 +124,16 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.sweep.dir=results/ablation_paper
+    - hydra.sweep.dir=outputs/ablation_paper64
     task:
     - cell.profile=xfeat_rotref
     - ablation=paper
-    - worlds=32
-    - engine.num_hypotheses=64
-    - engine.servo_steps=100
+    - worlds=64
+    - engine.servo_steps=120
   job:
     name: ablate
     chdir: false
-    override_dirname: ablation=paper,cell.profile=xfeat_rotref,engine.num_hypotheses=64,engine.servo_steps=100,worlds=32
+    override_dirname: ablation=paper,cell.profile=xfeat_rotref,engine.servo_steps=120,worlds=64
     id: ablate_3
     num: 3
     config_name: ablate
@@ -159,7 +158,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/ablation_paper/3
+    output_dir: /work/main/outputs/ablation_paper64/3
     choices:
       ablation: paper
       hydra/env: default
