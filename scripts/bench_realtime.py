@@ -10,7 +10,7 @@ sample depth (5×5 median) and back-project, RANSAC-KU against the reference poi
 pose to the configuration (jitted ``to_config``), one PD step (jitted ``pd_step``).
 
 Rows (same frames, same keypoints, measured in this run):
-  jax         the loop as shipped: JAX RANSAC-KU (PoseEstimator, 256 hypotheses, jitted)
+  jax         the loop as shipped: JAX RANSAC-KU (PoseEstimator, --hypotheses, jitted)
   numpy       baseline: the same step with a vectorised NumPy RANSAC-Kabsch (256 hypotheses)
   cv2_affine  baseline: the same step with cv2.estimateAffine3D (RANSAC; affine, not rigid)
 Each row: warm-up pass, then the median (and p90) over repeats × frames of the step time; the
@@ -108,6 +108,9 @@ def main() -> None:
     ap.add_argument("--keypoints", type=int, default=300)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--hypotheses", type=int, default=128, help="RANSAC hypotheses per frame")
+    ap.add_argument("--refine", default="ray", help="ray | none (pose refinement)")
+    ap.add_argument("--refine-iterations", type=int, default=2, help="Gauss–Newton steps")
     ap.add_argument("--tracker", default="lk_anchored", help="lk_anchored (default) | lk")
     ap.add_argument(
         "--no-lk-refine",
@@ -132,7 +135,9 @@ def main() -> None:
     t_true = np.stack([np.asarray(p.t) for p in rel]).astype(np.float32)
     space = discover_config_space(jnp.asarray(R_true), jnp.asarray(t_true))
     slot = 3
-    est_cfg = PoseEstimatorConfig()
+    est_cfg = PoseEstimatorConfig(
+        num_hypotheses=args.hypotheses, refine=args.refine, refine_iterations=args.refine_iterations
+    )
     estimator = PoseEstimator(est_cfg, intr.as_array(), seed=args.seed)
     rng = np.random.default_rng(args.seed)
 
@@ -219,7 +224,11 @@ def main() -> None:
         "image": [intr.width, intr.height],
         "tracker": args.tracker,
         "tracker_kwargs": tkw,
-        "estimator": {"num_hypotheses": est_cfg.num_hypotheses, "refine": est_cfg.refine},
+        "estimator": {
+            "num_hypotheses": est_cfg.num_hypotheses,
+            "refine": est_cfg.refine,
+            "refine_iterations": est_cfg.refine_iterations,
+        },  # fmt: skip
         "rows": rows,
         "breakdown_ms": breakdown,
         "target_ms": 10.0,

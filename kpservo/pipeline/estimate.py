@@ -32,6 +32,8 @@ class PoseEstimatorConfig:
             kpservo.geometry.refine) or "none" (plain KU on the inliers, the paper's baseline).
         depth_sigma_rel: depth noise σ/z assumed by the ray-aware refinement.
         pixel_sigma_px: keypoint noise σ assumed by the ray-aware refinement, pixels.
+        refine_iterations: Gauss–Newton steps of the refinement (each ~0.7 ms for 300 points
+            on this CPU; 3 reach most of the gain from a RANSAC start).
         max_refine_deg: the refined pose is kept only if it turns the RANSAC pose by less
             than this (and does not raise the plain inlier RMS by more than 25 %).
     """
@@ -43,6 +45,7 @@ class PoseEstimatorConfig:
     depth_sigma_rel: float = 0.02
     pixel_sigma_px: float = 0.5
     max_refine_deg: float = 1.5
+    refine_iterations: int = 8
 
     def __post_init__(self) -> None:
         if self.num_hypotheses < 1:
@@ -106,7 +109,9 @@ def _estimate(key, P0, P, valid, uv0, uv, intr, cfg: PoseEstimatorConfig):
             pixel_sigma=cfg.pixel_sigma_px,
             focal_px=0.5 * (intr[0] + intr[1]),
         )
-        refined = refine_pose_ray_aware(P0, P, res.inliers & valid, pose, noise)
+        refined = refine_pose_ray_aware(
+            P0, P, res.inliers & valid, pose, noise, iterations=cfg.refine_iterations
+        )
         # Guard: the weighted optimum trusts lateral residuals ~25× more than depth ones, so a
         # step that tilts a near-planar point set costs it little; on rare frames (1 in ~20
         # sequences here) Gauss–Newton walked 10° away. Keep the refined pose only if its plain

@@ -121,6 +121,16 @@ def test_exception_in_loop_stops_robot(emu):
 
 
 def test_sigint_stops_robot_and_restores_handler(emu):
+    # A process started in the background (CI, nohup) inherits SIGINT as ignored; the driver
+    # passes the signal on to the handler it found, so install Python's default one here.
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _sigint_case(emu)
+    finally:
+        signal.signal(signal.SIGINT, outer)
+
+
+def _sigint_case(emu):
     before = signal.getsignal(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt):
         with RVRDriver(emu.port, watchdog_timeout_s=5.0, **FAST) as rvr:
