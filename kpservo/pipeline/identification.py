@@ -21,6 +21,7 @@ from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_r
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.vision.camera import Intrinsics, RGBDFrame, frame_points
+from kpservo.vision.matchers.protocol import mask_keep
 from kpservo.vision.motion import (
     background_median,
     discover_moving_keypoints,
@@ -327,9 +328,11 @@ def identify_from_frames(
         min_displacement_px=cfg.min_displacement_px,
         min_visible_fraction=cfg.min_visible_fraction,
     )
+    # The body's silhouette in I_0, eroded: seeds the second pass, filters the keypoints and
+    # becomes the body mask (one temporal median over the sequence, computed once).
+    interior = silhouette_interior(images, cfg.edge_margin_px)
     if cfg.body_seed_spacing_px > 0 and moving.uv0.shape[0] >= 3:
         # Second pass: dense seeds inside the silhouette of the region that moved.
-        interior = silhouette_interior(images, cfg.edge_margin_px)
         seeds = grid_seeds(images[0], interior, cfg.body_seed_spacing_px)
         if seeds.shape[0] >= 3:
             tr = make_tracker(cfg.tracker).track(images, seeds)
@@ -344,11 +347,7 @@ def identify_from_frames(
                 )  # fmt: skip
     timings["track_s"] = time.perf_counter() - t0
     if cfg.edge_margin_px > 0 and moving.uv0.shape[0]:
-        interior = silhouette_interior(images, cfg.edge_margin_px)
-        h, w = interior.shape
-        j = np.clip(np.rint(moving.uv0[:, 0]).astype(int), 0, w - 1)
-        i = np.clip(np.rint(moving.uv0[:, 1]).astype(int), 0, h - 1)
-        keep = interior[i, j]
+        keep = mask_keep(moving.uv0, interior)
         moving = dataclasses.replace(
             moving, uv0=moving.uv0[keep], tracks=moving.tracks[:, keep],
             visible=moving.visible[:, keep], displacement_px=moving.displacement_px[keep],
@@ -408,7 +407,9 @@ def identify_from_frames(
         "num_samples": int(fit.num_samples),
     }
     union = motion_union(images)
-    body0 = _interior_or_hull(images, moving.uv0, cfg.edge_margin_px)
+    use_interior = cfg.edge_margin_px > 0 and mask_keep(moving.uv0, interior).mean() >= 0.5
+    # the hull when the silhouette misses most of the body's keypoints (colours like the floor)
+    body0 = interior if use_interior else _body_mask(images[0], moving.uv0)
     return Identification(
         space=space,
         M=np.asarray(fit.M, np.float64),
@@ -456,19 +457,6 @@ def silhouette_interior(images: Sequence[np.ndarray], margin_px: int) -> np.ndar
     cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
     return cv2.erode(filled, k).astype(bool)
-
-
-def _interior_or_hull(images, uv0: np.ndarray, margin_px: int) -> np.ndarray:
-    """The eroded silhouette of the body in I_0, or (when that misses most of the body's
-    keypoints, e.g. a body whose colours match the background) their dilated convex hull."""
-    if margin_px > 0:
-        interior = silhouette_interior(images, margin_px)
-        h, w = interior.shape
-        j = np.clip(np.rint(uv0[:, 0]).astype(int), 0, w - 1)
-        i = np.clip(np.rint(uv0[:, 1]).astype(int), 0, h - 1)
-        if interior[i, j].mean() >= 0.5:
-            return interior
-    return _body_mask(images[0], uv0)
 
 
 def _body_mask(image: np.ndarray, uv: np.ndarray, dilate_px: int = 12) -> np.ndarray:
