@@ -164,15 +164,13 @@ class ConfigController:
             )
         self.space = ident.space
         self.num_inputs = d
-        u_max = np.inf if cfg.u_max is None else np.asarray(cfg.u_max, np.float32)
-        if cfg.u_max is not None and len(cfg.u_max) != d:
-            raise ValueError(f"u_max needs {d} entries, got {len(cfg.u_max)}")
-        u_max6 = u_max if np.ndim(u_max) == 0 else np.asarray(ident.space.pad(jnp.asarray(u_max)))
-        u_max6 = (
-            np.where(np.isfinite(u_max6) & (u_max6 > 0), u_max6, np.inf)
-            if np.ndim(u_max6)
-            else u_max6
-        )
+        u_max6 = np.inf
+        if cfg.u_max is not None:
+            if len(cfg.u_max) != d:
+                raise ValueError(f"u_max needs {d} entries, got {len(cfg.u_max)}")
+            # actuator limits in the active slots of the (6,) layout (pd_step zeroes the others)
+            u_max6 = np.full(6, np.inf, np.float32)
+            u_max6[np.asarray(ident.space.mask)] = cfg.u_max
         self.params = make_pd_controller(
             jnp.asarray(M, jnp.float32), ident.dt, d_t=d_t, kp=cfg.kp, kd=cfg.kd,
             derivative_alpha=cfg.derivative_alpha, u_max=u_max6, tol_t=cfg.tol_t_m,
