@@ -22,7 +22,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
@@ -34,7 +34,7 @@ log = logging.getLogger("kpservo.ablate")
 
 @hydra.main(version_base=None, config_path="../conf", config_name="ablate")
 def main(cfg: DictConfig) -> float:
-    conf: ablation.AblateConf = OmegaConf.to_object(cfg)
+    conf = ablation.load_conf(cfg)
     ablation.enable_compilation_cache(conf.jax_cache_dir)
     out = Path(HydraConfig.get().runtime.output_dir)
     cells = ablation.expand_cells(conf)

@@ -50,13 +50,61 @@ class UsageError(ValueError):
     """A bad combination of arguments (exit status 2)."""
 
 
+def _yaml_path(name: str) -> Path:
+    return REPO / "conf" / "hardware" / f"{name}.yaml"
+
+
 def _load_yaml(name: str) -> dict:
     import yaml
 
-    path = REPO / "conf" / "hardware" / f"{name}.yaml"
+    path = _yaml_path(name)
     if not path.is_file():
         raise UsageError(f"missing default config {path}")
-    return yaml.safe_load(path.read_text()) or {}
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise UsageError(f"{path}: not valid YAML: {e}") from e
+    if data is not None and not isinstance(data, dict):
+        raise UsageError(f"{path}: expected a mapping of settings, got {type(data).__name__}")
+    return data or {}
+
+
+# The settings each conf/hardware file must hold, with their types (checked at start-up).
+SCHEMAS: dict[str, dict[str, type]] = {
+    "limits": {"max_linear_m_s": float, "max_angular_rad_s": float, "max_duration_s": float},
+    "oakd": {"width": int, "height": int, "fps": float, "preset": str, "timeout_s": float,
+             "ir_projector": float},
+    "rvr": {"port": str, "baud": int, "max_linear_m_s": float, "max_angular_rad_s": float,
+            "watchdog_timeout_s": float, "response_timeout_s": float, "wake_settle_s": float,
+            "drive_mode": str},
+    "sim": {"seed": int, "width": int, "height": int, "velocity_noise_rel": float,
+            "track_asymmetry": float, "slip": float, "workspace_margin_px": float},
+}  # fmt: skip
+
+
+def _conf(name: str) -> dict:
+    """conf/hardware/<name>.yaml, every key known, present and of its type (UsageError naming
+    the file and the key otherwise); values converted (int -> float where a float is due)."""
+    raw = _load_yaml(name)
+    schema, path = SCHEMAS[name], _yaml_path(name)
+    unknown = sorted(set(raw) - set(schema))
+    if unknown:
+        raise UsageError(f"{path}: unknown key(s) {unknown}; known: {sorted(schema)}")
+    out = {}
+    for key, typ in schema.items():
+        if key not in raw:
+            raise UsageError(f"{path}: missing key {key!r}")
+        v = raw[key]
+        if typ is float and isinstance(v, int | float) and not isinstance(v, bool):
+            out[key] = float(v)
+        elif typ is int and isinstance(v, int) and not isinstance(v, bool):
+            out[key] = v
+        elif typ is str and isinstance(v, str):
+            out[key] = v
+        else:
+            want = {float: "a number", int: "an integer", str: "a string"}[typ]
+            raise UsageError(f"{path}: {key} must be {want}, got {v!r}")
+    return out
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -128,6 +176,18 @@ def check_args(a: argparse.Namespace) -> None:
         raise UsageError("identify live needs --kind translation|rotation (or --camera replay:)")
     if a.fps is not None and not a.fps > 0:
         raise UsageError(f"--fps must be positive, got {a.fps}")
+    if a.fps is not None and not math.isfinite(a.fps):
+        raise UsageError(f"--fps must be finite, got {a.fps}")
+    for flag in ("speed", "turns", "max_linear", "max_angular", "max_duration"):
+        v = getattr(a, flag)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise UsageError(f"--{flag.replace('_', '-')} must be positive and finite, got {v}")
+    if a.goal is not None and not math.isfinite(a.goal):
+        raise UsageError(f"--goal must be finite, got {a.goal}")
+    if a.max_steps < 1:
+        raise UsageError(f"--max-steps must be >= 1, got {a.max_steps}")
+    for name in ("limits", "oakd", "rvr", "sim"):  # every hardware file, before any device
+        _conf(name)
     if a.sim_start is not None:
         _parse_pose(a.sim_start)
 
@@ -165,8 +225,8 @@ class Devices:
             if a.camera == "oakd":
                 from kpservo.hardware.oakd import OakDCamera
 
-                c = _load_yaml("oakd")
-                fps = a.fps or float(c["fps"])
+                c = _conf("oakd")
+                fps = a.fps if a.fps is not None else c["fps"]
                 self.camera = self._stack.enter_context(
                     OakDCamera(
                         int(c["width"]),
@@ -187,7 +247,7 @@ class Devices:
             if a.robot == "rvr" and drives:  # opened last: never woken when the camera fails
                 from kpservo.hardware.rvr import RVRDriver
 
-                c = _load_yaml("rvr")
+                c = _conf("rvr")
                 self.robot = RVRDriver(
                     a.port or c["port"], baud=int(c["baud"]),
                     max_linear_m_s=float(c["max_linear_m_s"]),
@@ -208,7 +268,7 @@ class Devices:
         from kpservo.sim.rvr import RVRTwin, RVRTwinConfig
 
         a = self.a
-        c = _load_yaml("sim")
+        c = _conf("sim")
         kw = {k: c[k] for k in ("seed", "width", "height", "velocity_noise_rel",
                                 "track_asymmetry", "slip")}  # fmt: skip
         if a.sim_size:
@@ -249,13 +309,13 @@ class Devices:
 def safe_actuator(a, dev: Devices, estop):
     from kpservo.pipeline.rvr import SafeActuator
 
-    c = _load_yaml("limits")
+    c = _conf("limits")
     twin = dev.twin
     return SafeActuator(
         dev.robot,
-        max_linear_m_s=a.max_linear or float(c["max_linear_m_s"]),
-        max_angular_rad_s=a.max_angular or float(c["max_angular_rad_s"]),
-        max_duration_s=a.max_duration or float(c["max_duration_s"]),
+        max_linear_m_s=c["max_linear_m_s"] if a.max_linear is None else a.max_linear,
+        max_angular_rad_s=c["max_angular_rad_s"] if a.max_angular is None else a.max_angular,
+        max_duration_s=c["max_duration_s"] if a.max_duration is None else a.max_duration,
         workspace=dev.workspace(),
         estop=estop,
         # The twin's clock is simulated: limit simulated time, not wall time.
@@ -381,6 +441,20 @@ def do_identify(a, dev: Devices, run: Path, estop) -> dict:
     return summary
 
 
+def frame_clock(dev: Devices):
+    """ "Now" on the camera's clock, for the servo loop's frame-age check: the twin's simulated
+    time, or the host's monotonic clock for the OAK-D (DepthAI's ``getTimestamp`` is
+    host-synchronised ``steady_clock``, which is ``time.monotonic`` here)."""
+    if dev.twin is not None and dev.camera is dev.twin:
+        twin = dev.twin
+        return lambda: twin.time
+    if dev.a.camera == "oakd":
+        import time
+
+        return time.monotonic
+    return None
+
+
 def do_servo(a, dev: Devices, run: Path, estop) -> dict:
     import numpy as np
 
@@ -393,11 +467,13 @@ def do_servo(a, dev: Devices, run: Path, estop) -> dict:
     info = json.loads(side.read_text()) if side.is_file() else {}
     ref_pose = info.get("sim_reference_pose_2d")
     _start_twin(dev, a, list(ref_pose) if ref_pose else [0.0, 0.0, 0.0])
-    c = _load_yaml("limits")
+    c = _conf("limits")
     cfg = AxisServoConfig(
         tracking=TrackingConfig(matcher=a.matcher),
-        max_linear_m_s=min(a.max_linear or float(c["max_linear_m_s"]), 0.4),
-        max_angular_rad_s=min(a.max_angular or float(c["max_angular_rad_s"]), 1.5),
+        max_linear_m_s=min(c["max_linear_m_s"] if a.max_linear is None else a.max_linear, 0.4),
+        max_angular_rad_s=min(
+            c["max_angular_rad_s"] if a.max_angular is None else a.max_angular, 1.5
+        ),
         max_steps=a.max_steps,
     )
     servo = AxisServo(ident, cfg)
@@ -427,7 +503,7 @@ def do_servo(a, dev: Devices, run: Path, estop) -> dict:
     src = RecordingSource(dev.camera, rec)
     ended = None
     try:
-        res = servo.run(src, act, goal, relative=a.relative, truth=truth)
+        res = servo.run(src, act, goal, relative=a.relative, truth=truth, clock=frame_clock(dev))
     except BaseException as e:
         ended = type(e).__name__
         raise

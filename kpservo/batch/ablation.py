@@ -236,10 +236,29 @@ def expand_cells(conf: AblateConf) -> list[dict[str, Any]]:
         c = dict(base)
         c.update(dict(zip(names, combo, strict=True)))
         cells.append(c)
+    for name, g in conf.gain_sets.items():
+        ok = len(g) == 2 and all(isinstance(v, int | float) and math.isfinite(v) for v in g)
+        if not ok or not g[0] > 0 or not g[1] >= 0:
+            raise ValueError(f"gain_sets.{name}={list(g)}: need [kp, kd], finite, kp > 0, kd >= 0")
     for c in cells:
         if c["gains"] not in conf.gain_sets:
             raise ValueError(f"gains {c['gains']!r} not in gain_sets {sorted(conf.gain_sets)}")
     return cells
+
+
+def load_conf(cfg) -> AblateConf:
+    """The composed OmegaConf -> AblateConf, refusing keys added with ``+`` that no field
+    reads and NaN/inf in any float field (ValueError naming the dotted key)."""
+    from omegaconf import OmegaConf
+
+    from kpservo.pipeline.appconfig import _check_finite, _unknown_keys
+
+    conf: AblateConf = OmegaConf.to_object(cfg)
+    unknown = _unknown_keys(cfg, conf)
+    if unknown:
+        raise ValueError(f"unknown config keys {unknown} (see AblateConf for the fields)")
+    _check_finite(conf)
+    return conf
 
 
 def engine_config(conf: AblateConf, cell: dict[str, Any] | None = None):

@@ -102,6 +102,8 @@ class EngineConfig:
             bad("num_keypoints", "RANSAC-KU needs at least 3 keypoints")
         if self.num_hypotheses < 1:
             bad("num_hypotheses", "must be >= 1")
+        if self.ransac_min_inliers < 3:
+            bad("ransac_min_inliers", "a pose needs at least 3 inliers")
         if self.ident_steps < 2:
             bad("ident_steps", "need at least 2 steps to identify a configuration space")
         if self.servo_steps < 1:

@@ -110,11 +110,11 @@ def refine_pose_ray_aware(
         P: (N, 3) float, metres: back-projected points of the reference frame (camera frame).
         Q: (N, 3) float, metres: corresponding points of the current frame (camera frame).
         mask: (N,) bool or float weights: which correspondences to use (RANSAC inliers).
-            Masked-out rows may hold NaN.
+            Masked-out rows (weight 0, negative or not finite) may hold NaN.
         init: starting pose (e.g. ``RansacResult.pose``).
         noise: ``RayNoise`` of both frames (same camera).
         iterations: static number of Levenberg–Marquardt-guarded Gauss–Newton steps.
-        damping: initial Levenberg term relative to the normal matrix's mean diagonal (÷3.3
+        damping: initial Levenberg term relative to the normal matrix's diagonal (÷3.3
             after a step that lowers the cost, ×10 after one that does not); keeps the solve
             finite when fewer than 3 points are used (the pose then barely moves).
 
@@ -130,7 +130,13 @@ def refine_pose_ray_aware(
         raise ValueError(f"mask must be ({P.shape[0]},), got {mask.shape}")
     dtype = jnp.result_type(P.dtype, Q.dtype, jnp.float32)
     w = mask.astype(dtype)
-    use = (w > 0) & jnp.all(jnp.isfinite(P), axis=1) & jnp.all(jnp.isfinite(Q), axis=1)
+    # A non-finite weight counts as unused (as in kabsch_umeyama): √inf would poison the cost.
+    use = (
+        (w > 0)
+        & jnp.isfinite(w)
+        & jnp.all(jnp.isfinite(P), axis=1)
+        & jnp.all(jnp.isfinite(Q), axis=1)
+    )
     w = jnp.where(use, w, 0.0)
     P = jnp.where(use[:, None], P.astype(dtype), jnp.array([0.0, 0.0, 1.0], dtype))
     Q = jnp.where(use[:, None], Q.astype(dtype), jnp.array([0.0, 0.0, 1.0], dtype))
@@ -164,8 +170,13 @@ def refine_pose_ray_aware(
         r, J = r_of(zero), jax.jacfwd(r_of)(zero)  # (3N,), (3N, 6)
         A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
         g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
-        scale = jnp.trace(A) / 6.0 + 1e-30
-        delta = jnp.linalg.solve(A + (lam * scale) * jnp.eye(6, dtype=dtype), -g)
+        # Marquardt's scaling: damp and solve where A has a unit diagonal. One λ·mean(diag A)
+        # for all six mixes rad² with m²: for scenes far from 1 m it froze rotation (1e-3 m)
+        # or translation (1e3 m) and the refinement stopped short (0.03 rad left at 1e-4 m).
+        diag = jnp.diagonal(A)
+        s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
+        A_s = A * s[:, None] * s[None, :]
+        delta = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
         R_new, t_new = perturbed(pose, c, delta)
         r_new = whitened(R_new, t_new)

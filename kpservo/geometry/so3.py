@@ -110,7 +110,11 @@ def log(R: jnp.ndarray) -> jnp.ndarray:
     axis = col / jnp.sqrt(diag_safe)
     sign = jnp.where(_dot(axis, skew) < 0.0, -1.0, 1.0)
     # θ from the symmetric branch: π − asin(sin θ) is better conditioned than acos near −1.
-    theta_pi = jnp.pi - jnp.arcsin(jnp.minimum(jnp.sqrt(jnp.where(near_pi, sin_sq, 0.25)), 1.0))
+    # Shim as in exp: sqrt'(0) is inf, so exactly at π (sin θ = 0) the root gets a safe input.
+    sin_sq_pi = jnp.where(near_pi, sin_sq, 0.25)
+    has_sin = sin_sq_pi > 0.0
+    sin_pi = jnp.where(has_sin, jnp.sqrt(jnp.where(has_sin, sin_sq_pi, 1.0)), 0.0)
+    theta_pi = jnp.pi - jnp.arcsin(jnp.minimum(sin_pi, 1.0))
     pi_branch = sign * theta_pi * axis
 
     return jnp.where(near_pi, pi_branch, generic)

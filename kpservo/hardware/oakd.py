@@ -24,17 +24,23 @@ from __future__ import annotations
 import datetime
 import importlib
 import logging
+import math
 from typing import Any
 
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.vision.camera import Intrinsics, RGBDFrame, SourceTimeout
 
 log = logging.getLogger(__name__)
 
 
 class OakDError(RuntimeError):
     """The OAK-D could not be used (depthai missing, no device, pipeline failure)."""
+
+
+class OakDTimeout(OakDError, SourceTimeout):
+    """No synchronised frame within ``timeout_s``: transient; the servo loops hold the robot
+    and try again (``SourceTimeout``) rather than ending the run."""
 
 
 def _import_depthai() -> Any:
@@ -74,8 +80,12 @@ class OakDCamera:
         timeout_s: float = 2.0,
         ir_projector: float = 0.0,
     ) -> None:
-        if width <= 0 or height <= 0 or not fps > 0:
-            raise ValueError(f"need positive width, height and fps, got {width}x{height}@{fps}")
+        if width <= 0 or height <= 0 or not 0 < fps < math.inf:
+            raise ValueError(
+                f"need positive width, height and finite fps, got {width}x{height}@{fps}"
+            )
+        if not 0 < timeout_s < math.inf:
+            raise ValueError(f"timeout_s must be positive and finite, got {timeout_s}")
         if not 0.0 <= ir_projector <= 1.0:
             raise ValueError(f"ir_projector must lie in [0, 1], got {ir_projector}")
         self.width, self.height, self.fps = int(width), int(height), float(fps)
@@ -162,7 +172,7 @@ class OakDCamera:
             raise OakDError("the OAK-D pipeline stopped (device unplugged or crashed?)")
         group = self._queue.get(datetime.timedelta(seconds=self.timeout_s))  # None on timeout
         if group is None:
-            raise OakDError(f"no frame from the OAK-D within {self.timeout_s:.1f} s")
+            raise OakDTimeout(f"no frame from the OAK-D within {self.timeout_s:.1f} s")
         rgb_msg, depth_msg = group["rgb"], group["depth"]
         bgr = np.asarray(rgb_msg.getCvFrame())
         depth_mm = np.asarray(depth_msg.getFrame())

@@ -1,6 +1,6 @@
 """Crash-safe recording of a run into a folder, readable back by :class:`ReplaySource`.
 
-Layout (format ``kpservo-recording``, version 1)::
+Layout (format ``kpservo-recording``, version 2)::
 
     RUN/manifest.json     format, version, num_frames, complete, rgb_format, depth_scale_m, meta
     RUN/intrinsics.json   fx, fy, cx, cy, width, height of the colour camera
@@ -16,6 +16,10 @@ without its newline, both of which the reader ignores. The manifest is rewritten
 (temporary file + ``os.replace``) after every frame and marked ``complete`` on close, so a
 reader can tell a finished run from a killed one; the line files, not the manifest counter,
 are the record of what landed.
+
+Every JSON document (the manifest, the intrinsics, each line) carries ``crc32``: the CRC32 of
+its other fields in canonical form (``canonical_json``), so that a changed digit inside a
+number is caught, not read as a different value. Version 1 (no such field) still replays.
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ import numpy as np
 from kpservo.vision.camera import Intrinsics, RGBDFrame
 
 FORMAT = "kpservo-recording"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)  # version 1: the same layout without the per-document crc32
 DEPTH_SCALE_M = 0.001  # one depth count = 1 mm
 MAX_DEPTH_M = 65.535  # beyond uint16 millimetres: stored as 0 (no reading)
 
@@ -50,6 +55,17 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
 def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
     """(H, W) uint16 millimetres -> (H, W) float32 metres (0 stays 0 = no reading)."""
     return (np.asarray(depth_mm).astype(np.float32) * np.float32(DEPTH_SCALE_M)).astype(np.float32)
+
+
+def canonical_json(record: dict) -> bytes:
+    """The bytes a document's ``crc32`` covers: every field but ``crc32``, keys sorted."""
+    body = {k: v for k, v in record.items() if k != "crc32"}
+    return json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+
+
+def with_crc(record: dict) -> dict:
+    """``record`` plus its ``crc32`` (see ``canonical_json``)."""
+    return {**record, "crc32": zlib.crc32(canonical_json(record))}
 
 
 def _fsync_dir(path: Path) -> None:
@@ -126,7 +142,7 @@ class Recorder:
         self._closed = False
         self._manifest_lock = threading.Lock()
         intr = {k: getattr(intrinsics, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
-        _write_atomic(self.path / "intrinsics.json", json.dumps(intr, indent=1).encode())
+        _write_atomic(self.path / "intrinsics.json", json.dumps(with_crc(intr), indent=1).encode())
         self._frames = open(self.path / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._commands = open(self.path / "commands.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._created = time.time()
@@ -268,7 +284,7 @@ class Recorder:
             os.replace(tmp, path)
 
     def _append(self, f, record: dict) -> None:
-        f.write(json.dumps(record) + "\n")
+        f.write(json.dumps(with_crc(record)) + "\n")
         f.flush()
         if self._fsync:
             os.fsync(f.fileno())
@@ -289,7 +305,9 @@ class Recorder:
             "depth_scale_m": DEPTH_SCALE_M,
             "meta": self.meta,
         }
-        _write_atomic(self.path / "manifest.json", json.dumps(manifest, indent=1).encode())
+        _write_atomic(
+            self.path / "manifest.json", json.dumps(with_crc(manifest), indent=1).encode()
+        )
 
 
 class RecordingSource:

@@ -5,12 +5,17 @@ Opening validates the whole recording: the manifest and intrinsics parse, every 
 truncated or altered files are found before the first frame, not half-way through a run). A
 recording whose manifest says ``complete: false`` is the record of a killed run: its last line
 may lack its newline and is then dropped, and it replays up to its last complete frame. A
-*complete* recording with such a line, or with fewer frames than its manifest counts, is refused.
+*complete* recording with such a line, or with fewer frames or commands than its manifest
+counts, is refused. Every field the writer puts in the manifest and in each line must be there
+with its JSON type (a wrongly typed or renamed field is corruption, not a default), and, from
+format version 2, with the ``crc32`` of its canonical form (so a changed digit inside a number
+is refused too; version-1 recordings, which have no such field, still replay).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import zlib
 from pathlib import Path
@@ -19,7 +24,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from kpservo.hardware.recording import FORMAT, VERSION, mm_to_depth
+from kpservo.hardware.recording import (
+    DEPTH_SCALE_M,
+    FORMAT,
+    READABLE_VERSIONS,
+    canonical_json,
+    mm_to_depth,
+)
 from kpservo.vision.camera import Intrinsics, RGBDFrame
 
 
@@ -29,6 +40,63 @@ class RecordingError(ValueError):
 
 class EndOfRecording(EOFError):
     """``capture()`` past the last frame of a non-looping replay."""
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    """A JSON number. NaN and inf pass: a run may have recorded such a command or timestamp,
+    and the record of a faulty run must stay readable."""
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+# What the Recorder writes: field -> (check, what the message says it must be).
+_INT = (_is_int, "an integer")
+_NUMBER = (_is_number, "a number")
+_POSITIVE = (lambda v: _is_number(v) and 0 < v < math.inf, "a positive finite number")
+_STR = (lambda v: isinstance(v, str), "a string")
+_MANIFEST_FIELDS = {
+    "complete": (lambda v: isinstance(v, bool), "true or false"),
+    "num_frames": _INT,
+    "num_commands": _INT,
+    "created_unix": _NUMBER,
+    "rgb_format": (lambda v: v in ("png", "jpg"), "'png' or 'jpg'"),
+    "depth_scale_m": (lambda v: v == DEPTH_SCALE_M, f"{DEPTH_SCALE_M} (millimetres)"),
+    "meta": (lambda v: isinstance(v, dict), "an object"),
+}
+_FRAME_FIELDS = {"index": _INT, "timestamp": _NUMBER, "source_index": _INT, "rgb": _STR,
+                 "depth": _STR, "rgb_crc32": _INT, "depth_crc32": _INT}  # fmt: skip
+_COMMAND_FIELDS = {
+    "index": _INT,
+    "timestamp": _NUMBER,
+    "u": (lambda v: isinstance(v, list) and all(_is_number(x) for x in v), "a list of numbers"),
+    "dt": _NUMBER,
+    "kind": (lambda v: v in ("apply", "stop"), "'apply' or 'stop'"),
+    "frame": (lambda v: _is_int(v) and v >= -1, "an integer >= -1"),
+}
+
+
+def _check_crc(where: str, rec: dict, version: int) -> None:
+    """From version 2 every document carries the CRC32 of its canonical form."""
+    if version < 2:
+        return
+    crc = rec.get("crc32")
+    if not _is_int(crc):
+        raise RecordingError(f"{where}: no crc32 field (format version {version} writes one)")
+    if zlib.crc32(canonical_json(rec)) != crc:
+        raise RecordingError(f"{where}: corrupt (its content does not match its crc32)")
+
+
+def _check_fields(where: str, rec: dict, fields: dict) -> None:
+    """Refuse a record (``where``: file and line) that lacks a field or holds a wrong value."""
+    missing = sorted(fields.keys() - rec.keys())
+    if missing:
+        raise RecordingError(f"{where} lacks required fields {missing}")
+    for key, (ok, what) in fields.items():
+        if not ok(rec[key]):
+            raise RecordingError(f"{where}: {key} is {rec[key]!r}, must be {what}")
 
 
 def _read_json(path: Path) -> Any:
@@ -92,34 +160,43 @@ class ReplaySource:
         m = _read_json(mpath)
         if not isinstance(m, dict) or m.get("format") != FORMAT:
             raise RecordingError(f"{mpath}: not a {FORMAT} manifest")
-        if m.get("version") != VERSION:
-            raise RecordingError(f"{mpath}: version {m.get('version')!r}, expected {VERSION}")
-        for key in ("complete", "num_frames"):
-            if key not in m:
-                raise RecordingError(f"{mpath}: no {key!r} field")
-        self.manifest = m
-        self.complete = bool(m["complete"])
-        self._intrinsics = self._read_intrinsics(self.path / "intrinsics.json")
-        fpath = self.path / "frames.jsonl"
-        frames, _ = read_jsonl(fpath, allow_partial_tail=not self.complete)
-        self.commands, _ = read_jsonl(
-            self.path / "commands.jsonl", allow_partial_tail=not self.complete
-        )
-        n_manifest = int(m["num_frames"])
-        # A kill between the line append and the manifest update leaves one line more; never less.
-        if len(frames) < n_manifest or (self.complete and len(frames) != n_manifest):
+        if not _is_int(m.get("version")) or m["version"] not in READABLE_VERSIONS:
             raise RecordingError(
-                f"{fpath}: truncated: {len(frames)} frame lines, manifest counts {n_manifest}"
+                f"{mpath}: version {m.get('version')!r}, expected one of {READABLE_VERSIONS}"
             )
+        self.version = v = m["version"]
+        _check_crc(str(mpath), m, v)
+        _check_fields(str(mpath), m, _MANIFEST_FIELDS)
+        self.manifest = m
+        self.complete = m["complete"]
+        self._intrinsics_path = self.path / "intrinsics.json"
+        self._intrinsics = self._read_intrinsics(self._intrinsics_path, v)
+        fpath = self.path / "frames.jsonl"
+        cpath = self.path / "commands.jsonl"
+        frames, _ = read_jsonl(fpath, allow_partial_tail=not self.complete)
+        self.commands, _ = read_jsonl(cpath, allow_partial_tail=not self.complete)
+        # A kill between a line append and the manifest update leaves lines more; never fewer.
+        counted = [(fpath, frames, "frame", m["num_frames"]),
+                   (cpath, self.commands, "command", m["num_commands"])]  # fmt: skip
+        for lpath, lines, what, n_manifest in counted:
+            if len(lines) < n_manifest or (self.complete and len(lines) != n_manifest):
+                raise RecordingError(
+                    f"{lpath}: truncated: {len(lines)} {what} lines, manifest counts "
+                    f"{n_manifest} ({mpath})"
+                )
         for n, rec in enumerate(frames):
-            missing = {"index", "timestamp", "rgb", "depth"} - rec.keys()
-            if missing:
-                raise RecordingError(f"{fpath}: line {n + 1} lacks {sorted(missing)}")
+            _check_crc(f"{fpath}: line {n + 1}", rec, v)
+            _check_fields(f"{fpath}: line {n + 1}", rec, _FRAME_FIELDS)
             if rec["index"] != n:
                 raise RecordingError(f"{fpath}: line {n + 1} has index {rec['index']}, not {n}")
             if verify:
                 for key in ("rgb", "depth"):
-                    self._check_file(rec, key)
+                    self._check_file(rec, key, f"{fpath} line {n + 1}")
+        for n, rec in enumerate(self.commands):
+            _check_crc(f"{cpath}: line {n + 1}", rec, v)
+            _check_fields(f"{cpath}: line {n + 1}", rec, _COMMAND_FIELDS)
+            if rec["index"] != n:
+                raise RecordingError(f"{cpath}: line {n + 1} has index {rec['index']}, not {n}")
         if not frames:
             raise RecordingError(f"{fpath}: the recording holds no complete frame")
         self.frames_meta = frames
@@ -175,11 +252,13 @@ class ReplaySource:
         dmm = self._imread(rec, "depth", cv2.IMREAD_UNCHANGED)
         if bgr.shape != (h, w, 3) or bgr.dtype != np.uint8:
             raise RecordingError(
-                f"{self.path / rec['rgb']}: {bgr.shape} {bgr.dtype}, not ({h}, {w}, 3) uint8"
+                f"{self.path / rec['rgb']}: {bgr.shape} {bgr.dtype}, not ({h}, {w}, 3) uint8 "
+                f"as {self._intrinsics_path} says"
             )
         if dmm.shape != (h, w) or dmm.dtype != np.uint16:
             raise RecordingError(
-                f"{self.path / rec['depth']}: {dmm.shape} {dmm.dtype}, not ({h}, {w}) uint16"
+                f"{self.path / rec['depth']}: {dmm.shape} {dmm.dtype}, not ({h}, {w}) uint16 "
+                f"as {self._intrinsics_path} says"
             )
         return RGBDFrame(
             np.ascontiguousarray(bgr[..., ::-1]),
@@ -190,27 +269,27 @@ class ReplaySource:
         )
 
     # -- internals ------------------------------------------------------------------------
-    def _read_intrinsics(self, path: Path) -> Intrinsics:
+    def _read_intrinsics(self, path: Path, version: int) -> Intrinsics:
         d = _read_json(path)
+        if not isinstance(d, dict):
+            raise RecordingError(f"{path}: bad intrinsics (not a JSON object)")
+        _check_crc(str(path), d, version)
+        _check_fields(str(path), d, {"fx": _POSITIVE, "fy": _POSITIVE, "cx": _NUMBER,
+                                     "cy": _NUMBER, "width": _INT, "height": _INT})  # fmt: skip
         try:
             return Intrinsics(
-                float(d["fx"]),
-                float(d["fy"]),
-                float(d["cx"]),
-                float(d["cy"]),
-                int(d["width"]),
-                int(d["height"]),
-            )
-        except (KeyError, TypeError, ValueError) as e:
+                float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                d["width"], d["height"],
+            )  # fmt: skip
+        except ValueError as e:
             raise RecordingError(f"{path}: bad intrinsics ({e})") from e
 
-    def _check_file(self, rec: dict, key: str) -> None:
+    def _check_file(self, rec: dict, key: str, named_by: str) -> None:
         p = self.path / rec[key]
         if not p.is_file():
-            raise RecordingError(f"{p}: missing (frame {rec['index']})")
-        crc = rec.get(f"{key}_crc32")
-        if crc is not None and zlib.crc32(p.read_bytes()) != crc:
-            raise RecordingError(f"{p}: corrupt (CRC32 differs from the one recorded)")
+            raise RecordingError(f"{p}: missing (frame {rec['index']}, named by {named_by})")
+        if zlib.crc32(p.read_bytes()) != rec[f"{key}_crc32"]:
+            raise RecordingError(f"{p}: corrupt (CRC32 differs from the one in {named_by})")
 
     def _imread(self, rec: dict, key: str, flags: int) -> np.ndarray:
         p = self.path / rec[key]

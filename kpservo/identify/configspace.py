@@ -240,7 +240,8 @@ def _solve_pivot(R, t, w, ref_centroid, criterion, reg_rel, reg_abs, inputs=None
         b = t[1:] - t[:-1]
         ww = w[1:] * w[:-1]
         if inputs is not None:
-            U = inputs * ww[:, None]  # (T−1, m)
+            # where, not only a product: inputs of unused steps may be NaN (0 · NaN is NaN).
+            U = jnp.where(ww[:, None] > 0, inputs, 0.0) * ww[:, None]  # (T−1, m)
             Uq, s, _ = jnp.linalg.svd(U, full_matrices=False)
             keep = s > 1e-6 * jnp.max(s)  # rank-safe basis of the input span
             Uq = Uq * keep
@@ -283,7 +284,8 @@ def discover_config_space(
         ref_centroid: (3,) metres, the centroid of the reference keypoints; the pivot is
             regularised toward it along directions the rotations do not determine. Default
             0 (the camera origin); passing it keeps the pivot on the body.
-        valid: (T,) bool, frames to use (e.g. RANSAC ok); default all.
+        valid: (T,) bool, frames to use (e.g. RANSAC ok); default all. Frames with False, or
+            with a non-finite entry in R or t, take no part, so they may hold NaN/inf.
         pivot_criterion: "increment" (default) or "displacement", see ``_solve_pivot``.
         pivot_reg_rel, pivot_reg_abs: pivot regulariser λ = rel·tr(G)/3 + abs·T (rad²).
         inputs: (T−1, m) optional commands of the excitation, u_k acting between poses k and
@@ -370,6 +372,13 @@ def _discover(
     pivot_reg_abs,
 ) -> ConfigSpace:
     dtype = R.dtype
+    # Unused frames (valid False, or any non-finite entry) may hold NaN/inf: give them weight 0
+    # and the identity pose before anything multiplies them, since 0 · NaN is NaN.
+    finite = jnp.all(jnp.isfinite(R), axis=(1, 2)) & jnp.all(jnp.isfinite(t), axis=1)
+    w = jnp.where(finite, w, 0.0)
+    use = w > 0
+    R = jnp.where(use[:, None, None], R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(use[:, None], t, 0.0)
     r = jax.vmap(so3.log)(R)  # (T, 3) radians
     axes_r, sv_r, rms_r, mean_r = _principal(r, w, centre)
     d_r = _rank(sv_r, rms_r, ratio_threshold, noise_floor_r)

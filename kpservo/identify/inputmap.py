@@ -77,8 +77,9 @@ def _fit_core(
     """Weighted LS  Y ≈ U Mᵀ  with masks. Y: (n, d), U: (n, m), w: (n,) ∈ [0, 1]."""
     mask_y = mask_y.astype(Y.dtype)
     mask_u = mask_u.astype(U.dtype)
-    Y = Y * mask_y
-    U = U * mask_u
+    # where, not a product: inactive entries may hold NaN/inf (0 · NaN is NaN).
+    Y = jnp.where(mask_y > 0, Y, 0.0)
+    U = jnp.where(mask_u > 0, U, 0.0)
     n = jnp.maximum(jnp.sum(w > 0), 1)
     # Equilibrate input columns (unit weighted RMS); a column never excited keeps scale 1 and
     # shows up as a zero singular value.
@@ -102,6 +103,7 @@ def _fit_core(
         def body(_, X):
             r = jnp.linalg.norm(Y - Ue @ X, axis=1)
             med = jnp.nanmedian(jnp.where(w > 0, r, jnp.nan))
+            med = jnp.where(jnp.isnan(med), 0.0, med)  # no used sample: NaN would poison M
             delta = 2.0 * med if huber_delta is None else jnp.asarray(huber_delta, Y.dtype)
             delta = jnp.maximum(delta, 1e-12)
             hw = jnp.minimum(1.0, delta / jnp.maximum(r, 1e-30))
@@ -165,6 +167,10 @@ def _prepare(q, u, dt, valid, smoothing):
     T = u.shape[0]
     Y = (q[1:] - q[:-1]) / dt
     w = jnp.ones(T, dtype) if valid is None else jnp.asarray(valid).reshape(T).astype(dtype)
+    # Unused steps may hold NaN/inf (a lost frame): zero them before any product with w.
+    use = w > 0
+    Y = jnp.where(use[:, None], Y, 0.0)
+    u = jnp.where(use[:, None], u, 0.0)
     if smoothing and smoothing > 1:
         Y = _moving_average(Y * w[:, None], smoothing)
         U = _moving_average(u * w[:, None], smoothing)
@@ -247,7 +253,9 @@ def fit_input_map_report(
         q: (T+1, d) configurations (m for q_t entries, rad for q_r entries).
         u: (T, m) inputs; u_k acts between q_k and q_{k+1}.
         dt: sampling interval, seconds.
-        valid: (T,) bool, steps to use (both ends valid); default all.
+        valid: (T,) bool, steps to use (both ends valid); default all. Unused steps (and a
+            q sample whose both steps are unused) may hold NaN/inf; used ones may not (then
+            ``M`` is not finite and ``ok`` is False).
         smoothing: moving-average window (steps) applied to both q̇ and u; 0/1 = none.
         robust: Huber loss by IRLS (``huber_delta`` in q/s; default 2 × median residual norm).
         max_cond: largest acceptable condition number of the equilibrated inputs.

@@ -1,14 +1,16 @@
 """Structured configs of the Hydra apps (``experiments/identify.py``, ``experiments/servo.py``).
 
 Dataclasses registered in Hydra's ConfigStore, so a typo, a wrong type or an unknown key fails
-at start-up with Hydra's message; ``validate`` adds the range checks (negative gains, fewer than
-3 keypoints, ...) by building the pipeline's own frozen configs, which raise ``ValueError``.
+at start-up with Hydra's message; ``build`` adds the range checks (negative gains, fewer than
+3 keypoints, ...) by building the pipeline's own frozen configs, which raise ``ValueError``, and
+itself refuses NaN/inf anywhere and keys that a "+key=value" override slipped past the schema.
 Plain values, never config objects, reach jitted code.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import field
 
 from omegaconf import MISSING  # noqa: F401  (re-exported for apps)
@@ -148,6 +150,16 @@ def build(cfg) -> dict:
     from omegaconf import OmegaConf
 
     c: AppConf = OmegaConf.to_object(cfg)
+    # Hydra refuses a typo'd key, but a "+key=value" override adds one that nothing reads.
+    unknown = _unknown_keys(cfg, c)
+    if unknown:
+        raise ValueError(f"unknown config keys {unknown} (see AppConf for the fields)")
+    _check_finite(c)
+    if c.identify.steps < 3:
+        raise ValueError(f"identify.steps must be >= 3 (identification needs 3 commands), "
+                         f"got {c.identify.steps}")  # fmt: skip
+    if c.rerun_image_every < 1:
+        raise ValueError(f"rerun_image_every must be >= 1, got {c.rerun_image_every}")
     est = c.estimator.build()
     depth = c.depth.build()
     world = c.world.build()
@@ -174,3 +186,28 @@ def build(cfg) -> dict:
     explore = ExploreConfig(steps=c.identify.steps, dt_s=world.dt_s)
     return {"app": c, "world": world, "ident": ident, "servo": servo, "explore": explore,
             "scene": SceneConfig()}  # fmt: skip
+
+
+def _unknown_keys(node, obj, where: str = "") -> list[str]:
+    """Dotted keys of the OmegaConf ``node`` that are no field of its dataclass ``obj``."""
+    names = {f.name for f in dataclasses.fields(obj)}
+    out = []
+    for key in node.keys():
+        if key not in names:
+            out.append(f"{where}{key}")
+        elif dataclasses.is_dataclass(getattr(obj, key)):
+            out += _unknown_keys(node[key], getattr(obj, key), f"{where}{key}.")
+    return out
+
+
+def _check_finite(obj, where: str = "") -> None:
+    """Refuse NaN and ±inf in every float field (and float list) of a config dataclass: the
+    frozen configs' range checks compare, and a NaN passes every ``x < 0`` test."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_finite(value, f"{where}{f.name}.")
+            continue
+        values = value if isinstance(value, list | tuple) else [value]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ValueError(f"{where}{f.name}={value}: must be a finite number")

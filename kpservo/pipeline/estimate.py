@@ -58,6 +58,12 @@ class PoseEstimatorConfig:
             )
         if self.refine not in ("ray", "none"):
             raise ValueError(f"refine must be 'ray' or 'none', got {self.refine!r}")
+        # "not x >= 0" (rather than "x < 0") also refuses NaN.
+        for name in ("depth_sigma_rel", "pixel_sigma_px", "max_refine_deg"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.refine_iterations < 0:
+            raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,7 +136,11 @@ def _estimate(key, P0, P, valid, uv0, uv, intr, cfg: PoseEstimatorConfig):
         keep = (rms(refined) <= 1.25 * rms(pose) + 1e-4) & small_turn
         pose = Pose(jnp.where(keep, refined.R, pose.R), jnp.where(keep, refined.t, pose.t))
     ok = res.ok & (res.num_inliers >= cfg.min_inliers)
-    return pose, res.inliers, res.num_inliers, res.rms, ok
+    # an untrustworthy estimate reports what RANSAC's own ok=False does: no inliers, identity
+    eye = jnp.eye(3, dtype=pose.R.dtype)
+    pose = Pose(jnp.where(ok, pose.R, eye), jnp.where(ok, pose.t, jnp.zeros_like(pose.t)))
+    num = jnp.where(ok, res.num_inliers, 0)
+    return pose, res.inliers & ok, num, jnp.where(ok, res.rms, 0.0), ok
 
 
 class PoseEstimator:

@@ -20,7 +20,7 @@ import numpy as np
 from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_report
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.protocols import Actuator, RGBDSource
-from kpservo.vision.camera import Intrinsics, RGBDFrame, frame_points
+from kpservo.vision.camera import DEPTH_METHODS, Intrinsics, RGBDFrame, frame_points
 from kpservo.vision.matchers.protocol import mask_keep
 from kpservo.vision.motion import (
     background_median,
@@ -47,6 +47,15 @@ class DepthSamplingConfig:
     method: str = "median"
     window: int = 5
     edge_threshold: float | None = None
+
+    def __post_init__(self) -> None:
+        # sample_depth checks the same, but only once frames are in: refuse at start-up.
+        if self.method not in DEPTH_METHODS:
+            raise ValueError(f"depth method must be one of {DEPTH_METHODS}, got {self.method!r}")
+        if self.method == "median" and (self.window < 1 or self.window % 2 == 0):
+            raise ValueError(f"depth window must be a positive odd number, got {self.window}")
+        if self.edge_threshold is not None and not self.edge_threshold > 0:
+            raise ValueError(f"edge_threshold must be positive or None, got {self.edge_threshold}")
 
     def kwargs(self) -> dict:
         return {"method": self.method, "window": self.window, "edge_threshold": self.edge_threshold}

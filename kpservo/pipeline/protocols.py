@@ -10,7 +10,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.vision.camera import Intrinsics, RGBDFrame, SourceTimeout
+
+__all__ = ["Actuator", "RGBDSource", "SourceTimeout"]
 
 
 @runtime_checkable
@@ -21,7 +23,10 @@ class RGBDSource(Protocol):
     def intrinsics(self) -> Intrinsics: ...
 
     def capture(self) -> RGBDFrame:
-        """Return the newest frame (blocking until one is available). Raises on failure."""
+        """Return the newest frame (blocking until one is available).
+
+        Raises ``SourceTimeout`` when none came in time, another exception when the source
+        failed for good. ``frame.timestamp`` is on the source's clock (capture time)."""
         ...
 
     def close(self) -> None: ...

@@ -53,6 +53,7 @@ from kpservo.pipeline.identification import (
     identify_from_frames,
     record_excitation,
 )
+from kpservo.pipeline.servo import apply_and_capture, describe_error, safe_stop
 from kpservo.vision.camera import RGBDFrame, frame_points
 from kpservo.vision.matchers import make_matcher
 from kpservo.vision.matchers.protocol import Features, MatcherBase
@@ -433,6 +434,7 @@ class PoseTracker:
         self._P0: np.ndarray | None = None
         self._n_acquired = 0
         self.acquisitions = 0
+        self.tracker_hook: Callable[[Any], Any] | None = None  # wraps every new tracker
 
     def acquire(self, frame: RGBDFrame) -> PoseEstimate | None:
         _, kpts0, kpts1 = self.reid.match(frame.rgb, None)
@@ -446,7 +448,8 @@ class PoseTracker:
             return None  # keep the current tracks, if any
         keep = est.inliers
         self._P0 = P0[keep]
-        self._tracker = make_tracker(self.cfg.tracker)
+        tracker = make_tracker(self.cfg.tracker)
+        self._tracker = self.tracker_hook(tracker) if self.tracker_hook else tracker
         self._tracker.reset(frame.rgb, kpts1[keep])
         self._n_acquired = int(keep.sum())
         return est
@@ -481,7 +484,10 @@ class AxisServoConfig:
         tol_t_m, tol_r_deg: convergence tolerance on the *estimated* error.
         hold_steps: steps the error must stay inside the tolerance.
         max_steps: give up after this many control steps.
-        max_lost: consecutive frames without a trusted pose before giving up (robot stopped).
+        max_lost: consecutive steps without a trusted pose (no frame, stale frame, lost pose)
+            the loop rides out with the robot stopped before giving up.
+        max_frame_age_s: a frame older than this on the run's clock is not trusted (None: one
+            control period); a frame whose timestamp does not advance never is.
     """
 
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
@@ -494,10 +500,15 @@ class AxisServoConfig:
     tol_r_deg: float = 0.5
     hold_steps: int = 3
     max_steps: int = 200
-    max_lost: int = 3
+    max_lost: int = 50
+    max_frame_age_s: float | None = None
 
     def __post_init__(self) -> None:
-        if not self.kp > 0 or self.kd < 0:
+        if self.max_frame_age_s is not None and not self.max_frame_age_s > 0:
+            raise ValueError(
+                f"max_frame_age_s must be positive or None, got {self.max_frame_age_s}"
+            )
+        if not (self.kp > 0 and self.kd >= 0 and math.isfinite(self.kp + self.kd)):
             raise ValueError(f"need kp > 0 and kd >= 0, got kp={self.kp}, kd={self.kd}")
         if not 0 <= self.derivative_alpha < 1:
             raise ValueError(f"derivative_alpha must lie in [0, 1), got {self.derivative_alpha}")
@@ -514,10 +525,13 @@ class AxisServoResult:
     """Outcome of one 1-DoF servo run.
 
     Attributes:
-        status: "converged", "max_steps" or "lost: <reason>". converged: bool. steps: int.
+        status: "converged", "max_steps", "lost: <reason>" or "aborted: <reason>" (actuator
+            or source failed; robot stopped). converged: bool. steps: int.
         dof: "translation" / "rotation". s_start, s_goal: the scalar configuration (m or rad,
             rotation unwrapped from the start). log: per-step arrays s (K,), u (K, 2), error (K,),
-            num_inliers (K,), step_s (K,) compute time, and truth (K, ...) where given.
+            num_inliers (K,), held (K,) (zero commanded, pose not trusted), step_s (K,) compute
+            time, and truth (K, ...) where given.
+        events: (step, what happened) for every step that was not a plain tracked step.
     """
 
     status: str
@@ -527,6 +541,7 @@ class AxisServoResult:
     s_start: float
     s_goal: float
     log: dict[str, np.ndarray]
+    events: list[tuple[int, str]] = dataclasses.field(default_factory=list)
 
 
 class _ScalarPD:
@@ -545,6 +560,12 @@ class _ScalarPD:
             tol_r=math.radians(cfg.tol_r_deg), hold_steps=cfg.hold_steps,
         )  # fmt: skip
         self.state = pd_init(self.params)
+
+    def restart(self) -> None:
+        """Forget the derivative history (after held steps the controller did not see)."""
+        self.state = dataclasses.replace(
+            self.state, started=jnp.zeros((), bool), count=jnp.zeros((), jnp.int32)
+        )
 
     def __call__(self, s: float, s_goal: float) -> tuple[np.ndarray, Any]:
         q = np.zeros(6, np.float32)
@@ -604,6 +625,8 @@ class AxisServo:
         relative: bool = False,
         truth: Callable[[], dict] | None = None,
         on_step: Callable[[int, RGBDFrame, dict], None] | None = None,
+        clock: Callable[[], float] | None = None,
+        tracker_hook: Callable[[Any], Any] | None = None,
     ) -> AxisServoResult:
         """Servo from where the body is to ``goal`` (m or rad in the signed ``s`` of
         ``scalar_config``: 0 at I_0, positive forward / counter-clockwise; ``relative``: from
@@ -611,16 +634,41 @@ class AxisServo:
 
         A rotation goal is reached by the shortest turn unless ``relative`` (then exactly
         ``goal`` radians, e.g. 2π for a full turn). ``truth()`` is logged, never used.
+
+        Faults are handled as in ``Servo.run``: an untrusted step (no frame, a stale frame,
+        no trusted pose after re-acquisition) commands zero and the loop resumes once a
+        trusted pose comes back; a failing actuator or source ends the run "aborted: ..." with
+        the robot stopped. ``clock`` (the source's clock now) enables the frame-age check;
+        ``tracker_hook`` wraps every tracker made.
         """
         cfg, axis = self.cfg, self.axis
-        log: dict[str, list] = {k: [] for k in ("s", "u", "error", "num_inliers", "step_s")}
+        dt = self.ident.dt
+        max_age = dt if cfg.max_frame_age_s is None else cfg.max_frame_age_s
+        self.tracker.tracker_hook = tracker_hook
+        log: dict[str, list] = {k: [] for k in ("s", "u", "error", "num_inliers", "held",
+                                                "step_s")}  # fmt: skip
         truths: list[dict] = []
-        frame = source.capture()
+        events: list[tuple[int, str]] = []
+
+        def result(status, converged, k, s_start, s_goal):
+            out = _arrays(log)
+            if truths:
+                out.update(
+                    {f"true_{key}": np.asarray([t[key] for t in truths]) for key in truths[0]}
+                )
+            return AxisServoResult(status, converged, k, axis.dof, s_start, s_goal, out, events)
+
+        try:
+            frame = source.capture()
+        except Exception as e:
+            safe_stop(actuator)
+            return result(f"aborted: source failed: {describe_error(e)}", False, 0, math.nan,
+                          math.nan)  # fmt: skip
         est = self.tracker.acquire(frame)
         if est is None:
-            actuator.stop()
-            return AxisServoResult("lost: the start image could not be matched to I_0", False, 0,
-                                   axis.dof, math.nan, math.nan, _arrays(log))  # fmt: skip
+            safe_stop(actuator)
+            return result("lost: the start image could not be matched to I_0", False, 0,
+                          math.nan, math.nan)  # fmt: skip
         raw = scalar_config(self.ident, axis, est)
         s = s_start = raw
         if relative:
@@ -629,47 +677,70 @@ class AxisServo:
             s_goal = s_start + float(wrap_angle(goal - s_start))
         else:
             s_goal = float(goal)
-        pd = _ScalarPD(axis.dof, abs(axis.gain), self.ident.dt, cfg)
-        status, converged, lost, k = "max_steps", False, 0, 0
+        pd = _ScalarPD(axis.dof, abs(axis.gain), dt, cfg)
+        prev_ts = frame.timestamp
+        status, converged, lost, k, trusted = "max_steps", False, 0, 0, True
         try:
             for k in range(1, cfg.max_steps + 1):
                 t0 = time.perf_counter()
-                u, info = pd(s, s_goal)
+                if trusted:
+                    u, info = pd(s, s_goal)
+                else:
+                    u, info = np.zeros(2), None
                 compute = time.perf_counter() - t0
-                actuator.apply(u, self.ident.dt)
-                frame = source.capture()
+                frame, why, abort = apply_and_capture(
+                    actuator, u, dt, source, prev_ts, clock, max_age
+                )
+                if abort:
+                    status = abort
+                    events.append((k, status))
+                    break
                 t0 = time.perf_counter()
-                est = self.tracker.update(frame)
-                if est is None:
+                est = None
+                if why is None:
+                    prev_ts = frame.timestamp
+                    n_acq = self.tracker.acquisitions
+                    est = self.tracker.update(frame)
+                    if est is None:
+                        why = "pose lost, re-acquisition failed"
+                    elif self.tracker.acquisitions > n_acq:
+                        events.append((k, "re-acquired"))
+                if why is None:
+                    new = scalar_config(self.ident, axis, est)
+                    # Unwrap by the per-step increment (|Δ| < π at any sane rate).
+                    s = s + float(wrap_angle(new - raw)) if axis.dof == "rotation" else new
+                    raw = new
+                    if not trusted:
+                        events.append((k, f"resumed after {lost} held steps"))
+                        pd.restart()
+                    lost = 0
+                else:
+                    safe_stop(actuator)
+                    events.append((k, why))
                     lost += 1
-                    actuator.stop()
-                    if lost > cfg.max_lost:
-                        status = "lost: pose untrustworthy and re-acquisition failed"
-                        break
-                    continue
-                lost = 0
-                new = scalar_config(self.ident, axis, est)
-                # Unwrap by the per-step increment (|Δ| < π at any sane rate).
-                s = s + float(wrap_angle(new - raw)) if axis.dof == "rotation" else new
-                raw = new
                 compute += time.perf_counter() - t0
-                rec = {"s": s, "u": u, "error": s_goal - s, "num_inliers": est.num_inliers,
-                       "step_s": compute}  # fmt: skip
+                rec = {"s": s, "u": u, "error": s_goal - s,
+                       "num_inliers": est.num_inliers if est is not None else 0,
+                       "held": not trusted, "step_s": compute}  # fmt: skip
                 for key, v in rec.items():
                     log[key].append(v)
                 if truth is not None:
                     truths.append(truth())
+                if why is not None:
+                    trusted = False
+                    if lost > cfg.max_lost:
+                        status = f"lost: pose untrustworthy for {lost} steps (last: {why})"
+                        break
+                    continue
                 if on_step is not None:
                     on_step(k, frame, rec)
-                if bool(info.done):
+                was_trusted, trusted = trusted, True
+                if was_trusted and bool(info.done):
                     status, converged = "converged", True
                     break
         finally:
-            actuator.stop()
-        out = _arrays(log)
-        if truths:
-            out.update({f"true_{key}": np.asarray([t[key] for t in truths]) for key in truths[0]})
-        return AxisServoResult(status, converged, k, axis.dof, s_start, s_goal, out)
+            safe_stop(actuator)
+        return result(status, converged, k, s_start, s_goal)
 
 
 def _arrays(log: dict[str, list]) -> dict[str, np.ndarray]:
@@ -831,21 +902,39 @@ class PlanarServo:
         return self.model.state(est.R, est.t)
 
     def run(
-        self, source, actuator, goal: np.ndarray, *, truth: Callable[[], dict] | None = None
+        self,
+        source,
+        actuator,
+        goal: np.ndarray,
+        *,
+        truth: Callable[[], dict] | None = None,
+        clock: Callable[[], float] | None = None,
+        tracker_hook: Callable[[Any], Any] | None = None,
     ) -> PlanarServoResult:
         """From where the body is to ``goal`` (x, y, heading) in the model's plane.
-        ``truth()`` is logged after every step, never used for control."""
+        ``truth()`` is logged after every step, never used for control. Faults are handled
+        as in ``AxisServo.run`` (``clock``, ``tracker_hook`` likewise); ``self.events`` lists
+        (segment, step, what happened) for the steps that were not plain tracked steps."""
         cfg = self.cfg
         goal = np.asarray(goal, np.float64)
-        log: dict[str, list] = {"state": [], "u": [], "segment": []}
+        self._clock = clock
+        self.tracker.tracker_hook = tracker_hook
+        self.events: list[tuple[int, int, str]] = []
+        log: dict[str, list] = {"state": [], "u": [], "segment": [], "held": []}
         truths: list[dict] = []
         segments: list[dict] = []
-        frame = source.capture()
+        try:
+            frame = source.capture()
+        except Exception as e:
+            safe_stop(actuator)
+            return PlanarServoResult(f"aborted: source failed: {describe_error(e)}", False, [],
+                                     goal, np.full(3, np.nan), _arrays(log))  # fmt: skip
         est = self.tracker.acquire(frame)
         if est is None:
-            actuator.stop()
+            safe_stop(actuator)
             return PlanarServoResult("lost: the start image could not be matched to I_0", False,
                                      [], goal, np.full(3, np.nan), _arrays(log))  # fmt: skip
+        self._prev_ts = frame.timestamp
         state = self.model.state(est.R, est.t)
         status, converged = "max_rounds", False
         try:
@@ -858,10 +947,10 @@ class PlanarServo:
                     )
                     segments.append({"kind": seg.kind, "target": seg.target,
                                      "status": seg_status, "steps": steps})  # fmt: skip
-                    if seg_status.startswith("lost"):
+                    if seg_status.startswith(("lost", "aborted")):
                         status = seg_status
                         break
-                if status.startswith("lost"):
+                if status.startswith(("lost", "aborted")):
                     break
                 pos_err = float(np.hypot(*(goal[:2] - state[:2])))
                 head_err = abs(float(wrap_angle(goal[2] - state[2])))
@@ -871,7 +960,7 @@ class PlanarServo:
                     status, converged = "converged", True
                     break
         finally:
-            actuator.stop()
+            safe_stop(actuator)
         out = _arrays(log)
         if truths:
             out.update({f"true_{key}": np.asarray([t[key] for t in truths]) for key in truths[0]})
@@ -891,21 +980,45 @@ class PlanarServo:
             # The goal's projection on the current heading (negative = reverse): absorbs the
             # small aim error left by the first turn.
             s, s_goal = 0.0, float(heading @ (goal[:2] - origin))
-        lost, k = 0, 0
+        dt = self.ident.dt
+        max_age = dt if cfg.max_frame_age_s is None else cfg.max_frame_age_s
+        lost, k, trusted = 0, 0, True
         for k in range(1, cfg.max_steps + 1):
-            u, info = pd(s, s_goal)
-            if bool(info.done):
-                return state, "converged", k
-            actuator.apply(u, self.ident.dt)
-            frame = source.capture()
-            est = self.tracker.update(frame)
-            if est is None:
+            if trusted:
+                u, info = pd(s, s_goal)
+                if bool(info.done):
+                    return state, "converged", k
+            else:
+                u = np.zeros(2)
+            frame, why, abort = apply_and_capture(
+                actuator, u, dt, source, self._prev_ts, self._clock, max_age
+            )
+            if abort:
+                return state, abort, k
+            est = None
+            if why is None:
+                self._prev_ts = frame.timestamp
+                est = self.tracker.update(frame)
+                if est is None:
+                    why = "pose lost, re-acquisition failed"
+            log["held"].append(not trusted)
+            log["segment"].append(index)
+            log["u"].append(u)
+            if truth is not None:
+                truths.append(truth())
+            if why is not None:
+                safe_stop(actuator)
+                self.events.append((index, k, why))
+                log["state"].append(state)
                 lost += 1
-                actuator.stop()
+                trusted = False
                 if lost > cfg.max_lost:
-                    return state, "lost: pose untrustworthy and re-acquisition failed", k
+                    return state, f"lost: pose untrustworthy for {lost} steps (last: {why})", k
                 continue
-            lost = 0
+            if not trusted:
+                self.events.append((index, k, f"resumed after {lost} held steps"))
+                pd.restart()
+            lost, trusted = 0, True
             new = m.state(est.R, est.t)
             if seg.kind == "turn":
                 s += float(wrap_angle(new[2] - state[2]))
@@ -913,10 +1026,6 @@ class PlanarServo:
                 s = float(heading @ (new[:2] - origin))
             state = new
             log["state"].append(state)
-            log["u"].append(u)
-            log["segment"].append(index)
-            if truth is not None:
-                truths.append(truth())
         return state, "max_steps", k
 
 

@@ -10,7 +10,9 @@ fails too it stops the actuator and reports why.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
+import warnings
 from collections.abc import Callable
 
 import jax
@@ -25,6 +27,7 @@ from kpservo.vision.camera import RGBDFrame, frame_points
 from kpservo.vision.matchers import make_matcher
 from kpservo.vision.trackers import make_tracker
 from kpservo.vision.trackers.anchored import AnchoredLKTracker
+from kpservo.vision.trackers.protocol import Tracker
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,13 +55,15 @@ class ControllerConfig:
     run_forever: bool = False
 
     def __post_init__(self) -> None:
-        if self.kp < 0 or self.kd < 0:
+        if not (self.kp >= 0 and self.kd >= 0):  # "not >=" also refuses NaN
             raise ValueError(f"gains must be non-negative, got kp={self.kp}, kd={self.kd}")
         if self.kp == 0:
             raise ValueError("kp must be positive: with kp = 0 the loop never moves")
+        if not (math.isfinite(self.kp) and math.isfinite(self.kd)):
+            raise ValueError(f"gains must be finite, got kp={self.kp}, kd={self.kd}")
         if not 0 <= self.derivative_alpha < 1:
             raise ValueError(f"derivative_alpha must lie in [0, 1), got {self.derivative_alpha}")
-        if self.u_max is not None and any(not v > 0 for v in self.u_max):
+        if self.u_max is not None and any(not (v > 0 and math.isfinite(v)) for v in self.u_max):
             raise ValueError(f"u_max entries must be positive, got {self.u_max}")
         if not (self.tol_t_m > 0 and self.tol_r_deg > 0):
             raise ValueError("tolerances must be positive")
@@ -80,9 +85,15 @@ class ServoConfig:
         dense_acquisition: re-find the identification's dense keypoints when matching goal,
             start and re-acquisition frames (see ``Servo.acquire``); False = sparse matches only.
         dense_min_inliers: fewest RANSAC inliers for a dense acquisition to be used.
-        max_reacquire: consecutive failed re-acquisitions before the loop gives up.
-        max_frame_age_s: a frame older than this (vs the source clock of the previous
-            frame + dt) is not trusted.
+        max_reacquire: consecutive untrustworthy steps (no frame, stale frame, lost pose,
+            failed re-acquisition) the loop rides out with the robot stopped before it gives
+            up (default 50: five seconds at 10 Hz).
+        max_frame_age_s: a frame older than this on the source clock (``run(clock=...)``) is
+            not trusted; None = one control period. A frame whose timestamp does not advance
+            (a repeated buffer) is never trusted.
+        max_innovation_t_m, max_innovation_r_deg: a tracked pose further than this from the
+            prediction (last trusted q plus the commanded step M u dt) is not trusted (a
+            tracker gone wrong can still give RANSAC a consistent set); None = no check.
         seed: base of the RANSAC keys.
     """
 
@@ -94,8 +105,10 @@ class ServoConfig:
     q_filter_alpha: float = 0.0
     dense_acquisition: bool = True
     dense_min_inliers: int = 30
-    max_reacquire: int = 3
-    max_frame_age_s: float = float("inf")
+    max_reacquire: int = 50
+    max_frame_age_s: float | None = None
+    max_innovation_t_m: float | None = 0.02
+    max_innovation_r_deg: float | None = 5.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -103,6 +116,12 @@ class ServoConfig:
             raise ValueError(f"q_filter_alpha must lie in [0, 1), got {self.q_filter_alpha}")
         if self.max_reacquire < 0:
             raise ValueError("max_reacquire must be >= 0")
+        for name in ("max_frame_age_s", "max_innovation_t_m", "max_innovation_r_deg"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be positive or None, got {v}")
+        if self.dense_min_inliers < 3:
+            raise ValueError(f"dense_min_inliers must be >= 3, got {self.dense_min_inliers}")
 
 
 @dataclasses.dataclass
@@ -132,12 +151,17 @@ class ServoResult:
     """Outcome and per-step log of one servo run.
 
     Attributes:
-        status: "converged", "max_steps" or "lost: <reason>".
+        status: "converged", "max_steps", "lost: <reason>" (the pose stayed untrustworthy
+            longer than ``max_reacquire`` steps) or "aborted: <reason>" (the actuator or the
+            source failed; the robot was stopped).
         converged: bool. steps: control steps taken.
         q_goal: (6,) goal configuration. q_start: (6,).
         log: per-step arrays: q (K, 6), u (K, m), error_t_m (K,), error_r_deg (K,),
-            num_inliers (K,), pose_ok (K,), reacquired (K,), step_s (K,) compute time per step,
-            and, where a truth callback was given, true_error_t_m / true_error_r_deg (K,).
+            num_inliers (K,), pose_ok (K,), reacquired (K,), held (K,) (True where the step
+            commanded zero because the pose was not trusted), step_s (K,) compute time per
+            step, and, where a truth callback was given, true_error_t_m / true_error_r_deg (K,).
+        events: (step, what happened) for every step that was not a plain tracked step:
+            "no frame", "stale frame", "pose not ok", "innovation ...", "re-acquired", ...
     """
 
     status: str
@@ -146,6 +170,7 @@ class ServoResult:
     q_goal: np.ndarray
     q_start: np.ndarray
     log: dict[str, np.ndarray]
+    events: list[tuple[int, str]] = dataclasses.field(default_factory=list)
 
 
 class ConfigController:
@@ -178,6 +203,21 @@ class ConfigController:
         )  # fmt: skip
         self.state = pd_init(self.params)
         self._step = jax.jit(pd_step)
+        self._M = M.astype(np.float64)
+        self._mask = np.asarray(ident.space.mask)
+
+    def restart(self) -> None:
+        """Forget the derivative history (after steps the controller did not see), keep the
+        convergence count at zero."""
+        self.state = dataclasses.replace(
+            self.state, started=jnp.zeros((), bool), count=jnp.zeros((), jnp.int32)
+        )
+
+    def predicted_step(self, u: np.ndarray, dt: float) -> np.ndarray:
+        """(6,) configuration change that command ``u`` held for ``dt`` should cause (M u dt)."""
+        dq = np.zeros(6)
+        dq[self._mask] = self._M @ np.asarray(u, np.float64) * dt
+        return dq
 
     def __call__(self, q: np.ndarray, q_goal: np.ndarray):
         u6, self.state, info = self._step(
@@ -291,83 +331,154 @@ class Servo:
         truth: Callable[[], tuple[float, float]] | None = None,
         progress: Callable[[int, int], None] | None = None,
         on_step: Callable[[int, RGBDFrame, dict], None] | None = None,
+        clock: Callable[[], float] | None = None,
+        tracker_hook: Callable[[Tracker], Tracker] | None = None,
     ) -> ServoResult:
         """Servo from wherever the body is now to ``q_goal``.
+
+        Every step is control → apply → capture → track → RANSAC-KU → checks. A step whose
+        pose cannot be trusted (no frame in time, a stale or repeated frame, RANSAC
+        ``ok=False``, a pose too far from the prediction) commands zero; on the next fresh
+        frame the loop tries its tracks, then re-acquires by matching against I_0, and resumes
+        where either gives a trusted pose. After ``max_reacquire`` untrusted steps in a row it
+        gives up ("lost: ..."). If the actuator or the source raises, the robot is stopped and
+        the run ends "aborted: ..." with its log; Ctrl-C stops the robot and propagates.
 
         Args:
             truth: optional callback -> (true translation error m, rotation error deg) now;
                 logged only, never used for control.
-            on_step: called after every step with (k, frame, record) for logging.
+            on_step: called after every step with (k, frame or None, record) for logging.
+            clock: () -> now on the source's clock, for the frame-age check (the sim's
+                ``world.time``; ``time.monotonic`` for a live camera). None: only repeated
+                timestamps are caught.
+            tracker_hook: wraps every tracker the loop makes (fault injection, logging).
         """
         cfg = self.cfg
         ctl = ConfigController(self.ident, cfg.controller)
-        tracker = make_tracker(cfg.tracker)
+        dt = self.ident.dt
+        max_age = dt if cfg.max_frame_age_s is None else cfg.max_frame_age_s
+
+        def new_tracker():
+            t = make_tracker(cfg.tracker)
+            return tracker_hook(t) if tracker_hook is not None else t
+
         log: dict[str, list] = {k: [] for k in (
             "q", "u", "error_t_m", "error_r_deg", "num_inliers", "pose_ok", "reacquired",
-            "step_s", "true_error_t_m", "true_error_r_deg",
+            "held", "step_s", "true_error_t_m", "true_error_r_deg",
         )}  # fmt: skip
+        events: list[tuple[int, str]] = []
         q_goal = np.asarray(q_goal, np.float64)
+        if q_goal.shape != (6,) or not np.all(np.isfinite(q_goal)):
+            raise ValueError(f"q_goal must be a finite (6,) configuration, got {q_goal!r}")
 
-        frame = source.capture()
+        def result(status, converged, k, q_start):
+            arrays = {key: np.asarray(v, np.float64) for key, v in log.items()}
+            return ServoResult(status, converged, k, q_goal, q_start, arrays, events)
+
+        try:
+            frame = source.capture()
+        except Exception as e:
+            safe_stop(actuator)
+            why = f"aborted: source failed: {describe_error(e)}"
+            return result(why, False, 0, np.full(6, np.nan))
         acq = self.acquire(frame)
         if acq is None:
-            actuator.stop()
-            empty = {k: np.asarray(v) for k, v in log.items()}
-            reason = "lost: start image could not be matched to I_0"
-            return ServoResult(reason, False, 0, q_goal, np.full(6, np.nan), empty)
+            safe_stop(actuator)
+            return result("lost: start image could not be matched to I_0", False, 0,
+                          np.full(6, np.nan))  # fmt: skip
+        tracker = new_tracker()
         self._start_tracker(tracker, frame, acq)
         P0 = acq.P0
         q = acq.q.copy()
         q_start = q.copy()
+        q_expect = q.copy()  # where the commands since the last trusted pose should have put q
+        prev_ts = frame.timestamp
         failures = 0
+        trusted = True  # q is the pose of the body now; False: the robot is held at zero
         status = "max_steps"
         converged = False
+        info = None
         k = 0
         try:
             for k in range(1, cfg.controller.max_steps + 1):
                 t_step = time.perf_counter()
-                u, info = ctl(q, q_goal)
-                actuator.apply(u, self.ident.dt)
+                if trusted:
+                    u, info = ctl(q, q_goal)
+                else:
+                    u = np.zeros(ctl.num_inputs)
                 t_cap = time.perf_counter()
-                prev_ts = frame.timestamp
-                frame = source.capture()
+                frame, why, abort = apply_and_capture(
+                    actuator, u, dt, source, prev_ts, clock, max_age
+                )
+                if abort:
+                    status = abort
+                    events.append((k, status))
+                    break
+                q_expect = q_expect + ctl.predicted_step(u, dt)
                 t_cap = time.perf_counter() - t_cap
-                uv, vis = tracker.step(frame.rgb)
-                P, valid = frame_points(frame, uv, **self._ref_depth_kw)
-                est = self.estimator(P0, P, valid & vis)
-                too_old = frame.timestamp - prev_ts > self.ident.dt + cfg.max_frame_age_s
-                reacquired = False
-                if not est.ok or too_old:
-                    actuator.stop()
-                    acq = None if too_old else self.acquire(frame)
-                    if acq is None:
-                        failures += 1
-                        if failures > cfg.max_reacquire:
-                            status = "lost: pose untrustworthy and re-acquisition failed"
-                            break
-                        self._record(
-                            log, q, np.zeros_like(u), info, est, False, t_step, t_cap, truth
-                        )
-                        continue
-                    tracker = make_tracker(cfg.tracker)
-                    self._start_tracker(tracker, frame, acq)
-                    P0, est, reacquired = acq.P0, acq.estimate, True
+                est, reacquired = None, False
+                if why is None:
+                    prev_ts = frame.timestamp
+                    uv, vis = tracker.step(frame.rgb)
+                    P, valid = frame_points(frame, uv, **self._ref_depth_kw)
+                    est = self.estimator(P0, P, valid & vis)
+                    if not est.ok:
+                        why = "pose not ok"
+                    else:
+                        why = self._innovation(self.config_of(est), q_expect)
+                    if why is not None:  # tracks gone bad: re-identify against I_0
+                        acq = self.acquire(frame)
+                        if acq is not None:
+                            tracker = new_tracker()
+                            self._start_tracker(tracker, frame, acq)
+                            P0, est, reacquired = acq.P0, acq.estimate, True
+                            events.append((k, f"{why}: re-acquired"))
+                            why = None
+                if why is not None:
+                    safe_stop(actuator)
+                    events.append((k, why))
+                    failures += 1
+                    self._record(log, q, u, info, est, False, not trusted, t_step, t_cap, truth)
+                    trusted = False
+                    if failures > cfg.max_reacquire:
+                        status = (f"lost: pose untrustworthy for {failures} steps "
+                                  f"(last: {why})")  # fmt: skip
+                        break
+                    continue
+                if not trusted:
+                    events.append((k, f"resumed after {failures} held steps"))
+                    ctl.restart()
                 failures = 0
                 q_new = self.config_of(est)
                 a = cfg.q_filter_alpha
-                q = a * q + (1 - a) * q_new if a > 0 else q_new
-                self._record(log, q, u, info, est, reacquired, t_step, t_cap, truth)
+                q = a * q + (1 - a) * q_new if (a > 0 and trusted) else q_new
+                q_expect = q.copy()
+                was_trusted, trusted = trusted, True
+                self._record(log, q, u, info, est, reacquired, not was_trusted, t_step, t_cap,
+                             truth)  # fmt: skip
                 if on_step:
-                    on_step(k, frame, {key: v[-1] for key, v in log.items()})
+                    on_step(k, frame, {key: v[-1] for key, v in log.items() if v})
                 if progress:
                     progress(k, cfg.controller.max_steps)
-                if bool(info.done):
+                if was_trusted and bool(info.done):
                     status, converged = "converged", True
                     break
         finally:
-            actuator.stop()
-        arrays = {key: np.asarray(v, np.float64) for key, v in log.items()}
-        return ServoResult(status, converged, k, q_goal, q_start, arrays)
+            safe_stop(actuator)
+        return result(status, converged, k, q_start)
+
+    def _innovation(self, q_new: np.ndarray, q_pred: np.ndarray) -> str | None:
+        """None if the tracked q agrees with the prediction, else why not."""
+        cfg = self.cfg
+        d = q_new - q_pred
+        dt_m, dr = float(np.linalg.norm(d[:3])), float(np.degrees(np.linalg.norm(d[3:])))
+        if not np.all(np.isfinite(q_new)):
+            return "non-finite pose"
+        if cfg.max_innovation_t_m is not None and dt_m > cfg.max_innovation_t_m:
+            return f"innovation {dt_m * 1e3:.0f} mm"
+        if cfg.max_innovation_r_deg is not None and dr > cfg.max_innovation_r_deg:
+            return f"innovation {dr:.1f} deg"
+        return None
 
     def _start_tracker(self, tracker, frame: RGBDFrame, acq: Acquisition) -> None:
         """Anchor the tracker to I_0 where it can (no drift over the run), else to ``frame``."""
@@ -378,20 +489,76 @@ class Servo:
             tracker.reset(frame.rgb, acq.uv)
 
     @staticmethod
-    def _record(log, q, u, info, est, reacquired, t_step, t_cap, truth) -> None:
+    def _record(log, q, u, info, est, reacquired, held, t_step, t_cap, truth) -> None:
         log["q"].append(np.asarray(q, np.float64))
         log["u"].append(np.asarray(u, np.float64))
-        log["error_t_m"].append(float(info.error_t))
-        log["error_r_deg"].append(float(np.degrees(info.error_r)))
-        log["num_inliers"].append(est.num_inliers)
-        log["pose_ok"].append(est.ok)
+        log["error_t_m"].append(float(info.error_t) if info is not None else np.nan)
+        log["error_r_deg"].append(float(np.degrees(info.error_r)) if info is not None else np.nan)
+        log["num_inliers"].append(est.num_inliers if est is not None else 0)
+        log["pose_ok"].append(bool(est.ok) if est is not None else False)
         log["reacquired"].append(reacquired)
+        log["held"].append(held)
         # compute time of the step, without the actuator/capture (rendering in the sim)
         log["step_s"].append(time.perf_counter() - t_step - t_cap)
         if truth is not None:
             et, er = truth()
             log["true_error_t_m"].append(et)
             log["true_error_r_deg"].append(er)
+
+
+def describe_error(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}"
+
+
+def apply_and_capture(
+    actuator: Actuator,
+    u: np.ndarray,
+    dt: float,
+    source: RGBDSource,
+    prev_ts: float,
+    clock: Callable[[], float] | None,
+    max_age_s: float,
+) -> tuple[RGBDFrame | None, str | None, str | None]:
+    """One step's I/O for the servo loops -> (frame, why it is untrusted, abort status).
+
+    ``apply(u, dt)`` then ``capture()``. A ``TimeoutError`` from the source (``SourceTimeout``)
+    is a missed frame: (None, "no frame ...", None). A frame that is stale (see
+    ``stale_reason``) comes back with the reason. Any other exception of either device ends the
+    run: (None, None, "aborted: ... failed: ..."); ``KeyboardInterrupt`` propagates.
+    """
+    try:
+        actuator.apply(u, dt)
+    except Exception as e:
+        return None, None, f"aborted: actuator failed: {describe_error(e)}"
+    try:
+        frame = source.capture()
+    except TimeoutError as e:
+        return None, f"no frame ({e})", None
+    except Exception as e:
+        return None, None, f"aborted: source failed: {describe_error(e)}"
+    return frame, stale_reason(frame, prev_ts, clock, max_age_s), None
+
+
+def stale_reason(
+    frame: RGBDFrame, prev_ts: float, clock: Callable[[], float] | None, max_age_s: float
+) -> str | None:
+    """Why ``frame`` cannot be trusted as the body's pose now (its timestamp did not advance
+    past ``prev_ts``, or on ``clock`` it is older than ``max_age_s``), or None."""
+    if not frame.timestamp > prev_ts:
+        return f"stale frame (timestamp {frame.timestamp:.3f} s did not advance)"
+    if clock is not None:
+        age = float(clock()) - frame.timestamp
+        if age > max_age_s + 1e-9:
+            return f"stale frame ({age * 1e3:.0f} ms old)"
+    return None
+
+
+def safe_stop(actuator: Actuator) -> None:
+    """Stop the actuator; a failing stop is reported, never allowed to mask the run's end."""
+    try:
+        actuator.stop()
+    except Exception as e:  # noqa: BLE001 - the robot's own watchdog is the last line
+        warnings.warn(f"actuator.stop() failed: {describe_error(e)}", RuntimeWarning, stacklevel=2)
 
 
 def run_gt_servo(

@@ -122,7 +122,7 @@ class TShapeConfig:
             bad("slide_range_m", self.slide_range_m, "must be positive")
         if not 0 < self.hinge_range_deg <= 179:
             bad("hinge_range_deg", self.hinge_range_deg, "must lie in (0, 179]")
-        if not self.dt_s > 0 or self.substeps < 1:
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0) or self.substeps < 1:
             bad("dt_s/substeps", (self.dt_s, self.substeps), "need dt_s > 0, substeps >= 1")
         if self.velocity_mode not in ("kinematic", "actuator"):
             bad("velocity_mode", self.velocity_mode, "must be 'kinematic' or 'actuator'")

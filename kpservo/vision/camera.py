@@ -69,6 +69,15 @@ class Intrinsics:
         )
 
 
+class SourceTimeout(TimeoutError):
+    """No frame arrived within the source's timeout: transient, the loop may try again.
+
+    Sources raise this (not a bare ``RuntimeError``) for a missed frame so that a servo loop
+    can tell a dropped frame, which it rides out with the robot stopped, from a source that
+    is gone, which ends the run.
+    """
+
+
 @dataclasses.dataclass(frozen=True)
 class RGBDFrame:
     """One RGB-D capture.

@@ -12,7 +12,7 @@ import pytest
 
 from kpservo.hardware import oakd
 from kpservo.hardware.oakd import OakDCamera, OakDError
-from kpservo.pipeline.protocols import RGBDSource
+from kpservo.pipeline.protocols import RGBDSource, SourceTimeout
 
 
 def test_missing_depthai_is_a_clear_error(monkeypatch):
@@ -193,8 +193,9 @@ def test_capture_converts_frames(fake):
     assert f.depth.dtype == np.float32 and f.depth[1, 1] == pytest.approx(1.234)
     assert f.depth[0, 0] == 0.0
     assert f.timestamp == 12.5 and f.index == 0
-    with pytest.raises(OakDError, match="no frame from the OAK-D within"):
+    with pytest.raises(OakDError, match="no frame from the OAK-D within") as info:
         cam.capture()
+    assert isinstance(info.value, SourceTimeout)  # transient: the servo loops hold and retry
     cam.close()
     assert ("pipeline", "stop") in log and ("device", "close") in log
     with pytest.raises(OakDError, match="closed"):

@@ -19,6 +19,7 @@ from kpservo.hardware.recording import (
     RecordingSource,
     depth_to_mm,
     mm_to_depth,
+    with_crc,
 )
 from kpservo.hardware.replay import EndOfRecording, RecordingError, ReplaySource
 from kpservo.pipeline.protocols import RGBDSource
@@ -192,7 +193,7 @@ def test_garbled_middle_line_is_refused_even_for_killed_runs(tmp_path):
     record(tmp_path / "run", 3)
     m = json.loads((tmp_path / "run" / "manifest.json").read_text())
     m["complete"] = False
-    (tmp_path / "run" / "manifest.json").write_text(json.dumps(m))
+    (tmp_path / "run" / "manifest.json").write_text(json.dumps(with_crc(m)))
     f = tmp_path / "run" / "frames.jsonl"
     lines = f.read_text().splitlines(keepends=True)
     lines[1] = "{garbage\n"
@@ -217,6 +218,8 @@ CHILD = textwrap.dedent(
         depth = rng.uniform(0.5, 2.0, size=(200, 320)).astype(np.float32)
         rec.add_frame(RGBDFrame(rgb, depth, intr, timestamp=0.1 * i, index=i))
         rec.add_command(np.array([0.1, 0.0]), 0.1)
+        if i == 0:
+            rec.flush()  # background mode acknowledges queued frames: make one durable first
         print(i, flush=True)
         i += 1
     """
@@ -260,12 +263,38 @@ def test_partial_tail_of_killed_run_is_dropped(tmp_path):
     record(tmp_path / "run", 3)
     m = json.loads((tmp_path / "run" / "manifest.json").read_text())
     m.update(complete=False, num_frames=2)
-    (tmp_path / "run" / "manifest.json").write_text(json.dumps(m))
+    (tmp_path / "run" / "manifest.json").write_text(json.dumps(with_crc(m)))
     f = tmp_path / "run" / "frames.jsonl"
     data = f.read_bytes()
     f.write_bytes(data[:-15])  # the kill came while the third line was being appended
     src = ReplaySource(tmp_path / "run")
     assert len(src) == 2 and not src.complete
+
+
+def test_version_1_recordings_still_replay_and_v2_needs_its_crcs(tmp_path):
+    """Format 2 added a crc32 to every JSON document; a version-1 folder (none) still reads,
+    a version-2 document without its crc32 is refused, naming the file."""
+    record(tmp_path / "run", 2)
+    run = tmp_path / "run"
+    want = [f.rgb.copy() for f in ReplaySource(run)]
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["version"] == 2 and "crc32" in m
+    for name in ("frames.jsonl", "commands.jsonl"):
+        recs = [json.loads(x) for x in (run / name).read_text().splitlines()]
+        assert all("crc32" in r for r in recs)
+        (run / name).write_text("".join(json.dumps({k: v for k, v in r.items() if k != "crc32"})
+                                        + "\n" for r in recs))  # fmt: skip
+    with pytest.raises(RecordingError, match=r"frames\.jsonl: line 1: no crc32 field"):
+        ReplaySource(run)
+    for name in ("manifest.json", "intrinsics.json"):
+        d = json.loads((run / name).read_text())
+        d.pop("crc32")
+        if name == "manifest.json":
+            d["version"] = 1
+        (run / name).write_text(json.dumps(d))
+    src = ReplaySource(run)
+    assert src.version == 1 and len(src) == 2
+    np.testing.assert_array_equal(src.capture().rgb, want[0])
 
 
 def test_background_writer_error_surfaces(tmp_path, monkeypatch):
