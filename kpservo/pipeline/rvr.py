@@ -53,7 +53,7 @@ from kpservo.pipeline.identification import (
     identify_from_frames,
     record_excitation,
 )
-from kpservo.pipeline.servo import apply_and_capture, describe_error, safe_stop
+from kpservo.pipeline.servo import apply_and_capture, describe_error, first_frame, safe_stop
 from kpservo.vision.camera import RGBDFrame, frame_points
 from kpservo.vision.matchers import make_matcher
 from kpservo.vision.matchers.protocol import Features, MatcherBase
@@ -659,7 +659,7 @@ class AxisServo:
             return AxisServoResult(status, converged, k, axis.dof, s_start, s_goal, out, events)
 
         try:
-            frame = source.capture()
+            frame = first_frame(source, cfg.max_lost + 1)
         except Exception as e:
             safe_stop(actuator)
             return result(f"aborted: source failed: {describe_error(e)}", False, 0, math.nan,
@@ -924,7 +924,7 @@ class PlanarServo:
         truths: list[dict] = []
         segments: list[dict] = []
         try:
-            frame = source.capture()
+            frame = first_frame(source, cfg.axis.max_lost + 1)
         except Exception as e:
             safe_stop(actuator)
             return PlanarServoResult(f"aborted: source failed: {describe_error(e)}", False, [],

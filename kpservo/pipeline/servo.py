@@ -376,7 +376,7 @@ class Servo:
             return ServoResult(status, converged, k, q_goal, q_start, arrays, events)
 
         try:
-            frame = source.capture()
+            frame = first_frame(source, cfg.max_reacquire + 1)
         except Exception as e:
             safe_stop(actuator)
             why = f"aborted: source failed: {describe_error(e)}"
@@ -537,6 +537,18 @@ def apply_and_capture(
     except Exception as e:
         return None, None, f"aborted: source failed: {describe_error(e)}"
     return frame, stale_reason(frame, prev_ts, clock, max_age_s), None
+
+
+def first_frame(source: RGBDSource, attempts: int) -> RGBDFrame:
+    """The start frame of a run: a missed frame (``TimeoutError``) is tried again, up to
+    ``attempts`` captures in all; the last timeout, or any other error, propagates."""
+    for i in range(max(1, attempts)):
+        try:
+            return source.capture()
+        except TimeoutError:
+            if i + 1 >= attempts:
+                raise
+    raise AssertionError("unreachable")
 
 
 def stale_reason(

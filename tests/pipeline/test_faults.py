@@ -330,3 +330,29 @@ def test_tshape_gives_up_stopped_when_the_pose_never_returns(tshape_identificati
     assert np.all(cmds[6:] == 0) and np.any(cmds[:5] != 0)  # first held step: the 7th command
     assert mon.last == "stop" and not mon.violations
     assert math.isfinite(res.log["q"][-1][0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dof", ["translation", "rotation"])
+def test_rvr_twin_start_frame_timeouts_are_retried(twin_scenes, dof):
+    """Dropped frames at the very start: the loop waits for a frame instead of giving up."""
+    from kpservo.pipeline.faultbench import FaultCase, run_case
+
+    row = run_case(twin_scenes[dof], FaultCase("start drops", (Fault("drop", 0, 3),)), seed=0)
+    assert row["faults_fired"] == 3 and row["status"] == "converged" and row["converged"], row
+    assert row["violations"] == 0 and row["stopped"] and row["held_steps"] == 0, row
+
+
+@pytest.mark.slow
+def test_tshape_start_frame_timeouts_are_retried_then_refused(tshape_scene):
+    from kpservo.pipeline.faultbench import FaultCase, run_case
+
+    row = run_case(tshape_scene, FaultCase("start drops", (Fault("drop", 0, 3),)), seed=3)
+    assert row["faults_fired"] == 3 and row["status"] == "converged" and row["converged"], row
+    assert row["violations"] == 0 and row["stopped"] and row["held_steps"] == 0, row
+    world = tshape_scene.world
+    tshape_scene.reset()
+    inj = FaultInjector([Fault("drop", 0, 1000)], clock=lambda: world.time)
+    res = tshape_scene.run(inj.source(world), CommandMonitor(world), inj.now, None)
+    assert res.status.startswith("aborted: source failed: SourceTimeout"), res.status
+    assert res.steps == 0 and len(inj.fired) == 51  # max_reacquire + 1 attempts
