@@ -8,6 +8,7 @@ from kpservo.control.pd import (
     PDState,
     make_pd_controller,
     pd_init,
+    pd_restart,
     pd_step,
 )
 
@@ -19,5 +20,6 @@ __all__ = [
     "PDState",
     "make_pd_controller",
     "pd_init",
+    "pd_restart",
     "pd_step",
 ]

@@ -206,6 +206,19 @@ def pd_init(params: PDController) -> PDState:
     )
 
 
+def pd_restart(state: PDState) -> PDState:
+    """``state`` with the derivative history and the convergence count forgotten: for a loop
+    that held the body for steps the controller did not see (the next ė starts afresh)."""
+    return PDState(
+        prev_q=state.prev_q,
+        deriv=state.deriv,
+        count=jnp.zeros((), jnp.int32),
+        done=state.done,
+        started=jnp.zeros((), bool),
+        steps=state.steps,
+    )
+
+
 def pd_step(
     params: PDController, state: PDState, q: jnp.ndarray, q_goal: jnp.ndarray
 ) -> tuple[jnp.ndarray, PDState, PDInfo]:

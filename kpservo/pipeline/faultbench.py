@@ -244,8 +244,6 @@ def ok_row(case: FaultCase, row: dict) -> bool:
 
 def check_recording(folder: Path, interrupted: bool) -> dict:
     """Read a run recording back: every frame decodes, the manifest is complete."""
-    import json
-
     from kpservo.hardware.replay import ReplaySource
 
     try:
@@ -253,10 +251,9 @@ def check_recording(folder: Path, interrupted: bool) -> dict:
         n = len(src)
         for i in range(n):
             src.frame(i)
-        manifest = json.loads((folder / "manifest.json").read_text())
-        ok = bool(manifest.get("complete")) and n >= 1
+        ok = src.complete and n >= 1
         if interrupted:
-            ok &= manifest.get("meta", {}).get("ended_by") == "KeyboardInterrupt"
+            ok &= src.manifest["meta"].get("ended_by") == "KeyboardInterrupt"
         return {"recording_ok": ok, "recording_frames": n}
     except Exception as e:  # noqa: BLE001 - reported in the row
         return {"recording_ok": False, "recording_error": f"{type(e).__name__}: {e}"}

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kpservo.control.pd import make_pd_controller, pd_init, pd_step
+from kpservo.control.pd import make_pd_controller, pd_init, pd_restart, pd_step
 from kpservo.identify import discover_config_space, fit_input_map_report
 from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import (
@@ -562,10 +562,8 @@ class _ScalarPD:
         self.state = pd_init(self.params)
 
     def restart(self) -> None:
-        """Forget the derivative history (after held steps the controller did not see)."""
-        self.state = dataclasses.replace(
-            self.state, started=jnp.zeros((), bool), count=jnp.zeros((), jnp.int32)
-        )
+        """Forget the derivative history after held steps the controller did not see."""
+        self.state = pd_restart(self.state)
 
     def __call__(self, s: float, s_goal: float) -> tuple[np.ndarray, Any]:
         q = np.zeros(6, np.float32)

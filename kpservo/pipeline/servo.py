@@ -2,9 +2,10 @@
 in the identified configuration space while tracking keypoints.
 
 Each step: control → apply → capture → track S' → RANSAC-KU against P_0 → q → convergence.
-When the pose becomes untrustworthy (too few inliers, RANSAC ``ok=False``, tracks lost) the loop
-commands zero and re-acquires S' by matching against I_0 instead of driving blind; if that
-fails too it stops the actuator and reports why.
+When a step cannot be trusted (no frame in time, a stale frame, RANSAC ``ok=False``, a pose far
+from the prediction) the loop commands zero and re-acquires S' by matching against I_0 instead
+of driving blind; if the pose stays untrusted it stops the actuator and reports why (see
+``Servo.run`` and docs/architecture.md, "Faults").
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kpservo.control.pd import make_pd_controller, pd_init, pd_step
+from kpservo.control.pd import make_pd_controller, pd_init, pd_restart, pd_step
 from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig, Identification
 from kpservo.pipeline.protocols import Actuator, RGBDSource
@@ -207,11 +208,8 @@ class ConfigController:
         self._mask = np.asarray(ident.space.mask)
 
     def restart(self) -> None:
-        """Forget the derivative history (after steps the controller did not see), keep the
-        convergence count at zero."""
-        self.state = dataclasses.replace(
-            self.state, started=jnp.zeros((), bool), count=jnp.zeros((), jnp.int32)
-        )
+        """Forget the derivative history after steps the controller did not see."""
+        self.state = pd_restart(self.state)
 
     def predicted_step(self, u: np.ndarray, dt: float) -> np.ndarray:
         """(6,) configuration change that command ``u`` held for ``dt`` should cause (M u dt)."""
@@ -416,7 +414,7 @@ class Servo:
                     break
                 q_expect = q_expect + ctl.predicted_step(u, dt)
                 t_cap = time.perf_counter() - t_cap
-                est, reacquired = None, False
+                est, q_new, reacquired = None, None, False
                 if why is None:
                     prev_ts = frame.timestamp
                     uv, vis = tracker.step(frame.rgb)
@@ -425,13 +423,14 @@ class Servo:
                     if not est.ok:
                         why = "pose not ok"
                     else:
-                        why = self._innovation(self.config_of(est), q_expect)
+                        q_new = self.config_of(est)
+                        why = self._innovation(q_new, q_expect)
                     if why is not None:  # tracks gone bad: re-identify against I_0
                         acq = self.acquire(frame)
                         if acq is not None:
                             tracker = new_tracker()
                             self._start_tracker(tracker, frame, acq)
-                            P0, est, reacquired = acq.P0, acq.estimate, True
+                            P0, est, q_new, reacquired = acq.P0, acq.estimate, acq.q, True
                             events.append((k, f"{why}: re-acquired"))
                             why = None
                 if why is not None:
@@ -449,7 +448,6 @@ class Servo:
                     events.append((k, f"resumed after {failures} held steps"))
                     ctl.restart()
                 failures = 0
-                q_new = self.config_of(est)
                 a = cfg.q_filter_alpha
                 q = a * q + (1 - a) * q_new if (a > 0 and trusted) else q_new
                 q_expect = q.copy()

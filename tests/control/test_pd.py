@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kpservo.control import PDController, make_pd_controller, pd_init, pd_step
+from kpservo.control import PDController, make_pd_controller, pd_init, pd_restart, pd_step
 from kpservo.identify import embed_input_map, fit_input_map_masked
 
 DT = 0.1
@@ -185,6 +185,22 @@ def test_stabilisation_mode_runs_forever_and_rejects_a_disturbance():
         dones.append(bool(info.done))
     assert not any(dones)
     assert errs[62] > 0.1 and errs[-1] < 1e-4
+
+
+def test_restart_forgets_the_derivative_and_the_hold_count():
+    """After pd_restart the next step is the proportional term alone (as the very first step
+    of a fresh controller), whatever q did while the loop was held."""
+    M, mask = random_world(jax.random.PRNGKey(3), 2, 1)
+    p = make_pd_controller(M, DT, mask=mask, kp=0.2, kd=0.3, hold_steps=3)
+    goal = jnp.zeros(6)
+    st = pd_init(p)
+    for q in (jnp.array([0.2, 0.1, 0, -0.4, 0, 0]), jnp.array([0.15, 0.08, 0, -0.3, 0, 0])):
+        _, st, _ = pd_step(p, st, q, goal)
+    q_after = jnp.array([0.05, -0.02, 0, 0.1, 0, 0])  # far from where the history left it
+    u_restart, st2, info = pd_step(p, pd_restart(st), q_after, goal)
+    u_fresh, _, _ = pd_step(p, pd_init(p), q_after, goal)
+    np.testing.assert_allclose(u_restart, u_fresh, rtol=1e-6, atol=1e-9)
+    assert int(pd_restart(st).count) == 0 and int(st2.steps) == int(st.steps) + 1
 
 
 def test_inactive_slots_are_ignored_and_concrete_M_equals_masked():
