@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from kpservo._struct import pytree_dataclass
 from kpservo.geometry import so3
@@ -88,3 +89,27 @@ class Pose:
     def log(self) -> jnp.ndarray:
         """``[r; t]`` with r = so3.log(R) (radians), t metres -> (6,). Inverse of Pose.exp."""
         return jnp.concatenate([so3.log(self.R), self.t])
+
+
+# --------------------------------------------------------------------------------------------
+# NumPy float64 views of a Pose, for the shell (sims, truth, plots), where float32 JAX products
+# would cost precision and a device round trip. The Pose methods above stay the jitted path.
+# --------------------------------------------------------------------------------------------
+
+
+def as_numpy(p: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """-> (R (3, 3), t (3,)) float64 NumPy arrays."""
+    return np.asarray(p.R, np.float64), np.asarray(p.t, np.float64)
+
+
+def compose_np(a: Pose, b: Pose) -> Pose:
+    """``a ∘ b`` (apply b first) in NumPy float64."""
+    Ra, ta = as_numpy(a)
+    Rb, tb = as_numpy(b)
+    return Pose(Ra @ Rb, Ra @ tb + ta)
+
+
+def inverse_np(a: Pose) -> Pose:
+    """The inverse pose in NumPy float64."""
+    R, t = as_numpy(a)
+    return Pose(R.T, -(R.T @ t))

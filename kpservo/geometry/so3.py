@@ -13,8 +13,11 @@ comparison the tests make against both.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Below this θ², exp/log use Taylor series: float32 has ~7 digits, so sin θ/θ etc. lose all
 # precision to cancellation well before θ² = 1e-6.
@@ -134,3 +137,49 @@ def angle(R: jnp.ndarray) -> jnp.ndarray:
 def geodesic_distance(R_a: jnp.ndarray, R_b: jnp.ndarray) -> jnp.ndarray:
     """Angle of R_aᵀ R_b in radians. R_a, R_b: (3, 3) -> ()."""
     return angle(_mm(R_a.T, R_b))
+
+
+# --------------------------------------------------------------------------------------------
+# Elementary rotations for NumPy and JAX callers (sims, twins, plots): the array module is taken
+# from the input, so a Python or NumPy angle gives a float64 NumPy matrix (math.sin/cos, as the
+# sims always used) and a JAX angle stays in the trace.
+# --------------------------------------------------------------------------------------------
+
+
+def _is_jax(x) -> bool:
+    return isinstance(x, jax.Array)
+
+
+def rot_x(theta):
+    """Rotation about x by ``theta`` radians: () -> (3, 3)."""
+    if _is_jax(theta):
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        z, o = jnp.zeros_like(c), jnp.ones_like(c)
+        return jnp.stack([jnp.stack([o, z, z]), jnp.stack([z, c, -s]), jnp.stack([z, s, c])])
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_z(theta):
+    """Rotation about z by ``theta`` radians: () -> (3, 3)."""
+    if _is_jax(theta):
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        z, o = jnp.zeros_like(c), jnp.ones_like(c)
+        return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def axis_angle_matrix(axis, angle):
+    """Rotation by ``angle`` radians about the UNIT vector ``axis`` (3,) -> (3, 3).
+
+    Rodrigues' formula R = I + sin θ [k]× + (1 − cos θ) [k]×² (Lynch & Park, eq. 3.51), for
+    constructing known rotations; ``exp`` is the guarded map for estimated axis-angles.
+    """
+    if _is_jax(axis) or _is_jax(angle):
+        k = jnp.asarray(axis)
+        K = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        return jnp.eye(3) + jnp.sin(angle) * K + (1 - jnp.cos(angle)) * (K @ K)
+    k = np.asarray(axis, float)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)

@@ -21,8 +21,11 @@ import numpy as np
 from mujoco import mjx
 
 from kpservo._struct import pytree_dataclass
-from kpservo.geometry.se3 import Pose
+from kpservo.geometry import so3
+from kpservo.geometry.pinhole import project_points
+from kpservo.geometry.se3 import Pose, inverse_np
 from kpservo.sim import tshape
+from kpservo.sim.camera import camera_pose_in_plane
 
 METRIC_KEYS = ("in_view", "min_margin_px")
 
@@ -52,38 +55,12 @@ class MJXState:
 # --------------------------------------------------------------------------------------------
 
 
-def _rot_z(theta: jnp.ndarray) -> jnp.ndarray:
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    z, o = jnp.zeros_like(c), jnp.ones_like(c)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
-
-
-def _axis_angle(k: jnp.ndarray, angle: jnp.ndarray) -> jnp.ndarray:
-    # Rodrigues' formula; k must be a unit vector.
-    K = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * K + (1 - jnp.cos(angle)) * (K @ K)
-
-
-def camera_pose_in_plane_jax(
-    tilt: jnp.ndarray, azimuth: jnp.ndarray, yaw: jnp.ndarray, distance: float
-) -> Pose:
-    """T_W_cam, as ``tshape.camera_pose_in_plane`` (radians, metres)."""
-    R0 = jnp.diag(jnp.array([1.0, -1.0, -1.0]))
-    axis = jnp.stack([-jnp.sin(azimuth), jnp.cos(azimuth), jnp.zeros_like(azimuth)])
-    R_tilt = _axis_angle(axis, tilt)
-    return Pose(R_tilt @ _rot_z(yaw) @ R0, R_tilt @ jnp.array([0.0, 0.0, distance]))
-
-
 def body_pose_plane_jax(q: jnp.ndarray, hinge_xy: jnp.ndarray) -> Pose:
     """T_W_B at q = (q1 m, q2 m, q3 rad): Rz(q3)(p - a) + a + (q1, q2, 0). q: (3,)."""
     assert q.shape == (3,), q.shape
     a = jnp.concatenate([hinge_xy, jnp.zeros(1, q.dtype)])
-    R = _rot_z(q[2])
+    R = so3.rot_z(q[2])
     return Pose(R, a - R @ a + jnp.concatenate([q[:2], jnp.zeros(1, q.dtype)]))
-
-
-def _inverse(p: Pose) -> Pose:
-    return Pose(p.R.T, -(p.R.T @ p.t))
 
 
 # --------------------------------------------------------------------------------------------
@@ -112,7 +89,7 @@ class MJXWorld:
         self._check_all_orientations()
         tilt, az, yaw = config.plane_angles_rad()
         self.mj_model = tshape.build_model(
-            config, tshape.camera_pose_in_plane(tilt, az, yaw, config.camera_distance_m)
+            config, camera_pose_in_plane(tilt, az, yaw, config.camera_distance_m)
         )
         self.model = mjx.put_model(self.mj_model)
         self.body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "tshape")
@@ -155,7 +132,7 @@ class MJXWorld:
         if cfg.yaw_deg is None:
             limit = min(intr.cx, intr.cy) - m
             for t in tilts:
-                T = tshape.camera_pose_in_plane(math.radians(t), 0.0, 0.0, cfg.camera_distance_m)
+                T = camera_pose_in_plane(math.radians(t), 0.0, 0.0, cfg.camera_distance_m)
                 R, c = np.asarray(T.R), np.asarray(T.t)
                 pc = (disc - c) @ R
                 rho = np.hypot(*(tshape.project_np(pc, intr) - [intr.cx, intr.cy]).T)
@@ -172,7 +149,7 @@ class MJXWorld:
             hi = np.array([intr.width - 1 - m, intr.height - 1 - m])
             for t in tilts:
                 poses = [
-                    tshape.camera_pose_in_plane(
+                    camera_pose_in_plane(
                         math.radians(t),
                         math.radians(az),
                         math.radians(cfg.yaw_deg),
@@ -183,10 +160,7 @@ class MJXWorld:
                 R = np.stack([np.asarray(p.R) for p in poses])  # (A, 3, 3) R_W_cam
                 c = np.stack([np.asarray(p.t) for p in poses])  # (A, 3)
                 pc = (disc[None] - c[:, None]) @ R  # (A, N, 3): R^T (p - c) per row
-                uv = np.stack(
-                    [intr.fx * pc[..., 0] / pc[..., 2] + intr.cx,
-                     intr.fy * pc[..., 1] / pc[..., 2] + intr.cy], -1,
-                )  # fmt: skip
+                uv = project_points(pc, intr.fx, intr.fy, intr.cx, intr.cy)
                 bad = np.any((uv < lo) | (uv > hi), axis=(1, 2)) | np.any(
                     pc[..., 2] <= cfg.near_m, 1
                 )
@@ -202,10 +176,10 @@ class MJXWorld:
         t_max = max(tilts)
         for az in (0.0, 45.0, 90.0):
             for yaw in (0.0, 45.0, 90.0, 135.0):
-                T = tshape.camera_pose_in_plane(
+                T = camera_pose_in_plane(
                     math.radians(t_max), math.radians(az), math.radians(yaw), cfg.camera_distance_m
                 )
-                why = tshape.view_violation(cfg, tshape._inverse(T), disc[:1])
+                why = tshape.view_violation(cfg, inverse_np(T), disc[:1])
                 if why is not None and ("background" in why or "horizon" in why):
                     raise ValueError(f"plane orientation (tilt {t_max:.1f} deg): {why}")
 
@@ -230,7 +204,7 @@ class MJXWorld:
             if cfg.yaw_deg is not None
             else jax.random.uniform(k3, maxval=2 * math.pi)
         )
-        return _inverse(camera_pose_in_plane_jax(tilt, az, yaw, cfg.camera_distance_m))
+        return camera_pose_in_plane(tilt, az, yaw, cfg.camera_distance_m).inverse()
 
     def reset(
         self, key: jax.Array, qpos: jnp.ndarray | None = None, T_cam_W: Pose | None = None
@@ -304,8 +278,7 @@ def _with_metrics(world: MJXWorld, state: MJXState) -> MJXState:
     pc = jnp.asarray(world._corners) @ T.R.T + T.t
     fx, fy, cx, cy = (world._intr[i] for i in range(4))
     z = jnp.maximum(pc[:, 2], 1e-6)
-    u = fx * pc[:, 0] / z + cx
-    v = fy * pc[:, 1] / z + cy
+    u, v = project_points(pc, fx, fy, cx, cy, z=z).T
     w, h = world._size
     margin = jnp.min(jnp.stack([u, v, (w - 1) - u, (h - 1) - v]))
     metrics = {

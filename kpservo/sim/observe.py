@@ -33,8 +33,9 @@ import jax
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, static_field
+from kpservo.geometry.pinhole import back_project_points, project_points
 from kpservo.geometry.se3 import Pose
-from kpservo.vision.camera import Intrinsics
+from kpservo.rgbd import Intrinsics
 
 
 @pytree_dataclass
@@ -200,7 +201,7 @@ def observe(
     pc = body_points.astype(jnp.float32) @ T_cam_B.R.T + T_cam_B.t
     z_true = pc[:, 2]
     z_safe = jnp.where(z_true > 1e-6, z_true, 1.0)
-    uv_true = jnp.stack([fx * pc[:, 0] / z_safe + cx, fy * pc[:, 1] / z_safe + cy], axis=1)
+    uv_true = project_points(pc, fx, fy, cx, cy, z=z_safe)
     in_image = (
         (uv_true[:, 0] >= -0.5)
         & (uv_true[:, 0] <= width - 0.5)
@@ -243,7 +244,7 @@ def observe(
 
     # 8. Back-projection.
     zv = jnp.where(valid, z_obs, 0.0)
-    P = jnp.stack([(uv[:, 0] - cx) / fx * zv, (uv[:, 1] - cy) / fy * zv, zv], axis=1)
+    P = back_project_points(uv, zv, fx, fy, cx, cy)
     return (
         uv.astype(jnp.float32),
         P.astype(jnp.float32),

@@ -7,8 +7,7 @@ Frames (right-handed):
   the textured top plate is at z = ``height_m``. Planar pose ``(x, y, theta)`` = B in W,
   theta counter-clockwise about z (a positive yaw rate is a left turn, as on the RVR).
 - ``cam`` (OpenCV: x right, y down, z forward). Untilted, the camera looks straight down with
-  x_cam = x_W and y_cam = -y_W; MuJoCo's camera (y up, looking along -z) is converted once
-  here: R_W_mjcam = R_W_cam @ diag(1, -1, -1).
+  x_cam = x_W and y_cam = -y_W; MuJoCo's camera convention is converted in ``kpservo.sim.camera``.
 
 Motion model (kinematic, by design): ``apply(u, dt)`` integrates the skid-steer kinematics
 below exactly (SE(2) exponential of a constant body twist) and writes the planar joints'
@@ -24,9 +23,9 @@ gives with every imperfection an explicit parameter. For ``u = [v, w]`` (m/s, ra
 
 (b = track width). With a = s = d = 0 this is the ideal unicycle: no sideways motion, ever.
 
-Camera helpers here (MuJoCo ↔ OpenCV, fovy → intrinsics) duplicate the few lines of
-``sim/tshape.py`` on purpose while both are young; rendering, textures and depth noise come
-from ``sim/render.py``. Factor the camera helpers into ``sim/render.py`` once both settle.
+The camera (fovy → intrinsics, placement, MJCF element) comes from ``sim/camera.py``;
+rendering, textures and depth noise from ``sim/render.py``; the SE(2) motion from
+``geometry/se2.py``.
 """
 
 from __future__ import annotations
@@ -40,9 +39,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from kpservo.geometry.se3 import Pose  # noqa: E402
+from kpservo.geometry import se2  # noqa: E402
+from kpservo.geometry.pinhole import project_points  # noqa: E402
+from kpservo.geometry.se3 import Pose, as_numpy, compose_np, inverse_np  # noqa: E402
+from kpservo.rgbd import Intrinsics, RGBDFrame  # noqa: E402
 from kpservo.sim import render as _render  # noqa: E402
-from kpservo.vision.camera import Intrinsics, RGBDFrame  # noqa: E402
+from kpservo.sim.camera import (  # noqa: E402
+    camera_pose_tilted_about_x,
+    fmt_floats,
+    intrinsics_from_fovy,
+    mjcf_camera,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,44 +125,17 @@ class RVRTwinConfig:
         )
 
     def intrinsics(self) -> Intrinsics:
-        """MuJoCo's pinhole: fy = (H/2)/tan(fovy/2), fx = fy (square pixels), principal point
-        (W-1)/2, (H-1)/2 (pixel centres at integers)."""
-        fy = (self.height / 2.0) / math.tan(math.radians(self.fovy_deg) / 2.0)
-        return Intrinsics(
-            fy, fy, (self.width - 1) / 2.0, (self.height - 1) / 2.0, self.width, self.height
-        )
+        """The pinhole of MuJoCo's camera (``sim.camera.intrinsics_from_fovy``)."""
+        return intrinsics_from_fovy(self.width, self.height, self.fovy_deg)
 
     def camera_pose_world(self) -> Pose:
         """T_W_cam (OpenCV camera in W), NumPy float64: looks at W's origin from
         ``camera_height_m``, tilted about W's x axis by ``camera_tilt_deg``."""
-        tilt, yaw = math.radians(self.camera_tilt_deg), math.radians(self.camera_yaw_deg)
-        R = _rot_x(tilt) @ _rot_z(yaw) @ np.diag([1.0, -1.0, -1.0])
-        return Pose(R, _rot_x(tilt) @ np.array([0.0, 0.0, self.camera_height_m]))
-
-
-def _rot_z(th: float) -> np.ndarray:
-    c, s = math.cos(th), math.sin(th)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_x(th: float) -> np.ndarray:
-    c, s = math.cos(th), math.sin(th)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _np_pose(p: Pose) -> tuple[np.ndarray, np.ndarray]:
-    return np.asarray(p.R, np.float64), np.asarray(p.t, np.float64)
-
-
-def _compose(a: Pose, b: Pose) -> Pose:
-    Ra, ta = _np_pose(a)
-    Rb, tb = _np_pose(b)
-    return Pose(Ra @ Rb, Ra @ tb + ta)
-
-
-def _inverse(a: Pose) -> Pose:
-    R, t = _np_pose(a)
-    return Pose(R.T, -(R.T @ t))
+        return camera_pose_tilted_about_x(
+            math.radians(self.camera_tilt_deg),
+            math.radians(self.camera_yaw_deg),
+            self.camera_height_m,
+        )
 
 
 def body_velocity(u: np.ndarray, config: RVRTwinConfig) -> np.ndarray:
@@ -170,31 +150,10 @@ def body_velocity(u: np.ndarray, config: RVRTwinConfig) -> np.ndarray:
     return np.array([vx, -config.icr_offset_m * wz, wz])
 
 
-def integrate_se2(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
-    """Exact motion under a constant body twist: pose (x, y, theta) in W, twist (v_x, v_y, w)
-    in B, dt seconds -> new pose. SE(2) exponential (e.g. Lynch & Park, Modern Robotics 3.3)."""
-    x, y, th = (float(c) for c in pose)
-    vx, vy, w = (float(c) for c in twist)
-    phi = w * dt
-    if abs(phi) > 1e-9:
-        sa, ca = math.sin(phi) / w, (1.0 - math.cos(phi)) / w
-    else:  # Taylor terms: sin(phi)/w -> dt, (1 - cos(phi))/w -> phi dt / 2
-        sa, ca = dt * (1 - phi * phi / 6), dt * phi / 2
-    dx_b, dy_b = sa * vx - ca * vy, ca * vx + sa * vy
-    c, s = math.cos(th), math.sin(th)
-    return np.array([x + c * dx_b - s * dy_b, y + s * dx_b + c * dy_b, th + phi])
-
-
-def _fmt(a) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
-
-
 def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
     """-> (MJCF XML, assets {filename: PNG bytes}) of the floor, the robot and the camera."""
     L, Wd, H = config.length_m, config.width_m, config.height_m
     T_W_cam = config.camera_pose_world()
-    R_wc, c = _np_pose(T_W_cam)
-    xyaxes = np.concatenate([R_wc[:, 0], -R_wc[:, 1]])  # MuJoCo camera: x right, y up
     # Top plate: one quad, the texture spans it once (no repeats); v = 0 is the image's top row
     # and lies at +x (forward), so the texture reads upright with the robot facing "up".
     px, py = 0.48 * L, 0.46 * Wd
@@ -237,15 +196,15 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
     <material name="floor" texture="floor" specular="0" shininess="0" reflectance="0"/>
     <material name="chassis" rgba="0.12 0.12 0.13 1" specular="0" shininess="0"/>
     <material name="tread" rgba="0.05 0.05 0.05 1" specular="0" shininess="0"/>
-    <mesh name="top" vertex="{_fmt(plate)}" face="0 1 2 0 2 3" texcoord="{_fmt(plate_tc)}"
+    <mesh name="top" vertex="{fmt_floats(plate)}" face="0 1 2 0 2 3" texcoord="{fmt_floats(plate_tc)}"
           inertia="shell"/>
-    <mesh name="floor" vertex="{_fmt(floor)}" face="0 1 2 0 2 3" texcoord="{_fmt(floor_tc)}"
+    <mesh name="floor" vertex="{fmt_floats(floor)}" face="0 1 2 0 2 3" texcoord="{fmt_floats(floor_tc)}"
           inertia="shell"/>
   </asset>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"
            specular="0 0 0" castshadow="false"/>
-    <camera name="cam" pos="{_fmt(c)}" xyaxes="{_fmt(xyaxes)}" fovy="{config.fovy_deg:.9g}"/>
+    {mjcf_camera(T_W_cam, config.fovy_deg)}
     <geom name="floor" type="mesh" mesh="floor" material="floor" pos="0 0 0"
           contype="0" conaffinity="0"/>
     <body name="rvr" pos="0 0 0">
@@ -287,7 +246,7 @@ class RVRTwin:
         self.config = config = config if config is not None else RVRTwinConfig()
         self._intrinsics = config.intrinsics()
         self.T_W_cam = config.camera_pose_world()
-        self.T_cam_W = _inverse(self.T_W_cam)
+        self.T_cam_W = inverse_np(self.T_W_cam)
         xml, assets = build_mjcf(config)
         self.model = mujoco.MjModel.from_xml_string(xml, assets)
         self.data = mujoco.MjData(self.model)
@@ -335,7 +294,7 @@ class RVRTwin:
             u = u * (1 + self.config.velocity_noise_rel * self._vel_rng.standard_normal(2))
         self.last_u = u.copy()
         twist = body_velocity(u, self.config)
-        self.data.qpos[:] = integrate_se2(self.data.qpos, twist, dt)
+        self.data.qpos[:] = se2.integrate(self.data.qpos, twist, dt)
         self._time += dt
         self.data.time = self._time
         mujoco.mj_forward(self.model, self.data)
@@ -384,13 +343,13 @@ class RVRTwin:
 
     def body_pose_cam(self) -> Pose:
         """T_cam_B now: p_cam = R p_B + t."""
-        return _compose(self.T_cam_W, self.T_W_B())
+        return compose_np(self.T_cam_W, self.T_W_B())
 
     @staticmethod
     def relative_pose(current: Pose, reference: Pose) -> Pose:
         """(R, t) with p_k = R p_0 + t for body points in camera coordinates:
         T_cam_B(k) ∘ T_cam_B(0)^-1."""
-        return _compose(current, _inverse(reference))
+        return compose_np(current, inverse_np(reference))
 
     def top_plate_corners(self) -> np.ndarray:
         """(4, 3) corners of the textured top plate in B, metres."""
@@ -410,10 +369,10 @@ class RVRTwin:
         self, points_body: np.ndarray, T_cam_B: Pose | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """points_body: (N, 3) in B -> (uv (N, 2) pixels, z (N,) metres) at T_cam_B (or now)."""
-        R, t = _np_pose(self.body_pose_cam() if T_cam_B is None else T_cam_B)
+        R, t = as_numpy(self.body_pose_cam() if T_cam_B is None else T_cam_B)
         pc = np.asarray(points_body, np.float64) @ R.T + t
         k = self._intrinsics
-        uv = np.stack([k.fx * pc[:, 0] / pc[:, 2] + k.cx, k.fy * pc[:, 1] / pc[:, 2] + k.cy], 1)
+        uv = project_points(pc, k.fx, k.fy, k.cx, k.cy)
         return uv, pc[:, 2]
 
     def in_view(self, margin_px: float = 0.0) -> bool:

@@ -11,8 +11,8 @@ Frames (all right-handed):
 - ``F`` (the joints' frame): axes = W's axes (slide 1 along x, slide 2 along y, hinge about z),
   origin on the hinge axis. The hinge passes through ``hinge_xy_m`` in B (the bar centre by
   default: a point of the body, not its centroid, which lies on the stem side).
-- ``cam`` (OpenCV): x right, y down, z forward. MuJoCo's camera (x right, y up, looking along
-  -z) is converted here, once: R_W_mjcam = R_W_cam @ diag(1, -1, -1).
+- ``cam`` (OpenCV): x right, y down, z forward; MuJoCo's camera convention is converted in
+  ``kpservo.sim.camera`` (the one place for it).
 
 Kinematics: p_W = Rz(q3) (p_B - a) + a + (q1, q2, 0), with a = (hinge_xy_m, 0). A command
 ``u = (v1, v2, w)`` (m/s, m/s, rad/s) is the joint velocity: q_dot = u.
@@ -37,9 +37,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from kpservo.geometry.se3 import Pose  # noqa: E402
+from kpservo.geometry import so3  # noqa: E402
+from kpservo.geometry.pinhole import project_points  # noqa: E402
+from kpservo.geometry.se3 import Pose, as_numpy, compose_np, inverse_np  # noqa: E402
+from kpservo.rgbd import Intrinsics, RGBDFrame  # noqa: E402
 from kpservo.sim import render as _render  # noqa: E402
-from kpservo.vision.camera import Intrinsics, RGBDFrame  # noqa: E402
+from kpservo.sim import tshape_mjcf  # noqa: E402
+from kpservo.sim.camera import camera_pose_in_plane, intrinsics_from_fovy  # noqa: E402, F401
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,13 +166,8 @@ class TShapeConfig:
         return math.radians(tilt), math.radians(az), math.radians(yaw)
 
     def intrinsics(self) -> Intrinsics:
-        """Pinhole intrinsics of MuJoCo's camera: fy = (H/2)/tan(fovy/2), fx = fy (square
-        pixels: MuJoCo sets the aspect ratio from the viewport), principal point at the image
-        centre, (W-1)/2, (H-1)/2 (OpenGL pixel i covers [i, i+1), its centre is pixel index i)."""
-        fy = (self.height / 2.0) / math.tan(math.radians(self.fovy_deg) / 2.0)
-        return Intrinsics(
-            fy, fy, (self.width - 1) / 2.0, (self.height - 1) / 2.0, self.width, self.height
-        )
+        """The pinhole of MuJoCo's camera (``sim.camera.intrinsics_from_fovy``)."""
+        return intrinsics_from_fovy(self.width, self.height, self.fovy_deg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,63 +224,19 @@ def sample_top_face(config: TShapeConfig, n: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([xy, np.full((n, 1), config.thickness_m)], axis=1)
 
 
-def rot_z(theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    # Rodrigues' formula.
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
-
-
-def camera_pose_in_plane(tilt: float, azimuth: float, yaw: float, distance: float) -> Pose:
-    """T_W_cam (OpenCV camera) for a camera ``distance`` from the plane centre, looking at it.
-
-    The untilted camera looks straight down (-z_W) with x_cam = x_W, y_cam = -y_W, rotated by
-    ``yaw`` about its axis; it is then tilted by ``tilt`` about the in-plane axis
-    (-sin az, cos az, 0), which moves it toward the direction ``azimuth``. Radians, metres.
-    """
-    R0 = np.diag([1.0, -1.0, -1.0])
-    R_tilt = _axis_angle(np.array([-math.sin(azimuth), math.cos(azimuth), 0.0]), tilt)
-    R = R_tilt @ rot_z(yaw) @ R0
-    c = R_tilt @ np.array([0.0, 0.0, distance])
-    return Pose(R, c)
-
-
 def body_pose_plane(q: np.ndarray, config: TShapeConfig) -> Pose:
     """T_W_B at joint positions q = (q1 m, q2 m, q3 rad): Rz(q3)(p - a) + a + (q1, q2, 0)."""
     q = np.asarray(q, float)
     if q.shape != (3,):
         raise ValueError(f"q must have shape (3,), got {q.shape}")
     a = np.array([*config.hinge_xy_m, 0.0])
-    R = rot_z(q[2])
+    R = so3.rot_z(q[2])
     return Pose(R, a - R @ a + np.array([q[0], q[1], 0.0]))
-
-
-def _pose_np(p: Pose) -> tuple[np.ndarray, np.ndarray]:
-    return np.asarray(p.R, float), np.asarray(p.t, float)
-
-
-def _compose(a: Pose, b: Pose) -> Pose:
-    Ra, ta = _pose_np(a)
-    Rb, tb = _pose_np(b)
-    return Pose(Ra @ Rb, Ra @ tb + ta)
-
-
-def _inverse(a: Pose) -> Pose:
-    R, t = _pose_np(a)
-    return Pose(R.T, -(R.T @ t))
 
 
 def project_np(points_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """(N, 3) camera-frame points -> (N, 2) pixels (u, v), float64."""
-    p = np.asarray(points_cam, float)
-    return np.stack(
-        [intr.fx * p[:, 0] / p[:, 2] + intr.cx, intr.fy * p[:, 1] / p[:, 2] + intr.cy], axis=1
-    )
+    return project_points(np.asarray(points_cam, float), intr.fx, intr.fy, intr.cx, intr.cy)
 
 
 def body_hull_points_plane(config: TShapeConfig) -> np.ndarray:
@@ -315,7 +270,7 @@ def view_violation(
     """None if every body point stays inside the image (with ``view_margin_px``) over the
     whole joint range and the background fills the view; else the reason, as a sentence."""
     intr = config.intrinsics()
-    R_cw, t_cw = _pose_np(T_cam_W)
+    R_cw, t_cw = as_numpy(T_cam_W)
     pw = body_hull_points_plane(config) if hull_W is None else hull_W
     pc = pw @ R_cw.T + t_cw
     m = config.view_margin_px
@@ -368,131 +323,9 @@ def check_view(config: TShapeConfig, T_cam_W: Pose, what: str = "plane") -> None
 # --------------------------------------------------------------------------------------------
 
 
-def _fmt(a) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
-
-
-def _top_mesh(config: TShapeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Flat T mesh at z = 0 (geom placed at the top face): vertices (8, 3), faces (6, 3),
-    texcoords (8, 2). One texture spans the T's bounding box, so no patch repeats."""
-    xy = t_outline(config)
-    verts = np.concatenate([xy, np.zeros((8, 1))], axis=1)
-    # Bar: fan over the 6 bar vertices (0, 1, 2, 5, 6, 7); stem: quad (2, 3, 4, 5). CCW from +z.
-    faces = np.array([[0, 1, 2], [0, 2, 5], [0, 5, 7], [5, 6, 7], [2, 3, 4], [2, 4, 5]])
-    lo, hi = xy.min(axis=0), xy.max(axis=0)
-    # v = 0 is the texture image's top row, so the image reads upright seen from +z.
-    tc = np.stack([(xy[:, 0] - lo[0]) / (hi - lo)[0], (hi[1] - xy[:, 1]) / (hi - lo)[1]], axis=1)
-    return verts, faces, tc
-
-
-# The flat textured mesh IS the top face (z = thickness); the side boxes stop 0.3 mm below
-# it so the two never z-fight.
-_BOX_GAP_M = 3e-4
-
-
 def build_mjcf(config: TShapeConfig, T_W_cam: Pose) -> tuple[str, dict[str, bytes]]:
     """-> (MJCF XML string, assets dict {filename: PNG bytes}) of the world."""
-    bw, bh = config.bar_size_m
-    sw, sh = config.stem_size_m
-    th = config.thickness_m
-    ax, ay = config.hinge_xy_m
-    R_wc, c = _pose_np(T_W_cam)
-    xyaxes = np.concatenate([R_wc[:, 0], -R_wc[:, 1]])  # MuJoCo camera: x right, y up
-    verts, faces, tc = _top_mesh(config)
-    tc_span = np.ptp(t_outline(config), axis=0)  # metres covered by the top texture (x, y)
-    half_bg = config.background_size_m / 2
-    rep = config.background_size_m / config.background_tile_m
-    bg_verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], dtype=float) * np.array(
-        [half_bg, half_bg, 0.0]
-    )
-    bg_tc = np.array([[0, rep], [rep, rep], [rep, 0], [0, 0]])
-    if config.top_texture is not None:
-        top_png = _render.load_texture_file(config.top_texture)
-    else:
-        span = float(np.max(tc_span))
-        top_png = _render.texture_png(
-            config.seed, config.top_texture_px, "body", span / config.top_texture_px
-        )
-    if config.background_texture is not None:
-        bg_png = _render.load_texture_file(config.background_texture)
-    else:
-        bg_png = _render.texture_png(
-            config.seed,
-            config.background_texture_px,
-            "background",
-            config.background_tile_m / config.background_texture_px,
-        )
-    assets = {"top.png": top_png, "background.png": bg_png}
-    # Inertia about the hinge of two uniform slabs (parallel axis theorem), COM on the hinge.
-    area_bar, area_stem = bw * bh, sw * sh
-    m_bar = config.mass_kg * area_bar / (area_bar + area_stem)
-    m_stem = config.mass_kg - m_bar
-    c_stem = np.array([0.0, -bh / 2 - sh / 2])
-    a = np.array([ax, ay])
-    izz = (
-        m_bar * (bw**2 + bh**2) / 12
-        + m_bar * float(np.sum(a**2))
-        + m_stem * (sw**2 + sh**2) / 12
-        + m_stem * float(np.sum((c_stem - a) ** 2))
-    )
-    ixx = iyy = izz  # only rotation about z is possible; any positive values do
-    shadow = "true" if config.shadows else "false"
-    hr = config.hinge_range_deg
-    r = config.slide_range_m
-    box_h = (th - _BOX_GAP_M) / 2
-    xml = f"""
-<mujoco model="tshape">
-  <compiler angle="degree" inertiafromgeom="false"/>
-  <option timestep="{config.timestep_s:.9g}" gravity="0 0 0" integrator="implicitfast">
-    <flag contact="disable"/>
-  </option>
-  <statistic extent="1" center="0 0 0"/>
-  <visual>
-    <global offwidth="{config.width}" offheight="{config.height}"/>
-    <map znear="{config.near_m:.9g}" zfar="{config.far_m:.9g}"/>
-    <quality shadowsize="{4096 if config.shadows else 0}" offsamples="{config.antialias_samples}"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.2 0.2 0.2" specular="0 0 0"/>
-  </visual>
-  <asset>
-    <texture name="top" type="2d" file="top.png"/>
-    <texture name="background" type="2d" file="background.png"/>
-    <material name="top" texture="top" specular="0" shininess="0" reflectance="0"/>
-    <material name="background" texture="background" specular="0" shininess="0" reflectance="0"/>
-    <material name="side" rgba="0.25 0.25 0.27 1" specular="0" shininess="0"/>
-    <mesh name="top" vertex="{_fmt(verts)}" face="{_fmt(faces.astype(float))}"
-          texcoord="{_fmt(tc)}" inertia="shell"/>
-    <mesh name="background" vertex="{_fmt(bg_verts)}" face="0 1 2 0 2 3"
-          texcoord="{_fmt(bg_tc)}" inertia="shell"/>
-  </asset>
-  <worldbody>
-    <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"
-           specular="0 0 0" castshadow="{shadow}"/>
-    <camera name="cam" pos="{_fmt(c)}" xyaxes="{_fmt(xyaxes)}" fovy="{config.fovy_deg:.9g}"/>
-    <geom name="background" type="mesh" mesh="background" material="background"
-          pos="0 0 -0.001" contype="0" conaffinity="0"/>
-    <body name="tshape" pos="0 0 0">
-      <inertial pos="{ax:.9g} {ay:.9g} {th / 2:.9g}" mass="{config.mass_kg:.9g}"
-                diaginertia="{ixx:.9g} {iyy:.9g} {izz:.9g}"/>
-      <joint name="slide1" type="slide" axis="1 0 0" limited="true" range="{-r:.9g} {r:.9g}"/>
-      <joint name="slide2" type="slide" axis="0 1 0" limited="true" range="{-r:.9g} {r:.9g}"/>
-      <joint name="hinge" type="hinge" axis="0 0 1" pos="{ax:.9g} {ay:.9g} 0"
-             limited="true" range="{-hr:.9g} {hr:.9g}"/>
-      <geom name="bar" type="box" size="{bw / 2:.9g} {bh / 2:.9g} {box_h:.9g}"
-            pos="0 0 {box_h:.9g}" material="side" contype="0" conaffinity="0"/>
-      <geom name="stem" type="box" size="{sw / 2:.9g} {sh / 2:.9g} {box_h:.9g}"
-            pos="0 {-bh / 2 - sh / 2:.9g} {box_h:.9g}" material="side" contype="0" conaffinity="0"/>
-      <geom name="top" type="mesh" mesh="top" material="top" pos="0 0 {th:.9g}"
-            contype="0" conaffinity="0"/>
-    </body>
-  </worldbody>
-  <actuator>
-    <velocity name="v1" joint="slide1" kv="{config.kv_slide:.9g}"/>
-    <velocity name="v2" joint="slide2" kv="{config.kv_slide:.9g}"/>
-    <velocity name="w" joint="hinge" kv="{config.kv_hinge:.9g}"/>
-  </actuator>
-</mujoco>
-"""
-    return xml, assets
+    return tshape_mjcf.build_mjcf(config, T_W_cam, t_outline(config))
 
 
 def build_model(config: TShapeConfig, T_W_cam: Pose) -> mujoco.MjModel:
@@ -523,7 +356,7 @@ class TShapeWorld:
         self.config = config = config if config is not None else TShapeConfig()
         tilt, az, yaw = config.plane_angles_rad()
         self.T_W_cam = camera_pose_in_plane(tilt, az, yaw, config.camera_distance_m)
-        self.T_cam_W = _inverse(self.T_W_cam)
+        self.T_cam_W = inverse_np(self.T_W_cam)
         check_view(
             config,
             self.T_cam_W,
@@ -642,20 +475,20 @@ class TShapeWorld:
 
     def pose_from_q(self, q: np.ndarray) -> Pose:
         """T_cam_B at joint positions q (forward kinematics without MuJoCo)."""
-        return _compose(self.T_cam_W, body_pose_plane(q, self.config))
+        return compose_np(self.T_cam_W, body_pose_plane(q, self.config))
 
     def body_pose_cam(self) -> Pose:
         """T_cam_B now, from MuJoCo's body pose (xpos, xmat): p_cam = R p_B + t."""
         T_W_B = Pose(
             self.data.xmat[self.body_id].reshape(3, 3).copy(), self.data.xpos[self.body_id].copy()
         )
-        return _compose(self.T_cam_W, T_W_B)
+        return compose_np(self.T_cam_W, T_W_B)
 
     @staticmethod
     def relative_pose(current: Pose, reference: Pose) -> Pose:
         """(R, t) with p_k = R p_0 + t for body points in camera coordinates (ARCHITECTURE
         convention): T_cam_B(k) ∘ T_cam_B(0)^-1."""
-        return _compose(current, _inverse(reference))
+        return compose_np(current, inverse_np(reference))
 
     def joint_frame(self, q: np.ndarray | None = None) -> Pose:
         """T_cam_F: the joints' frame in camera coordinates (axes: slide 1, slide 2, hinge
@@ -663,14 +496,14 @@ class TShapeWorld:
         In F, u = (v1, v2, w) is the body twist [w_F; v_F] = [(0, 0, w); (v1, v2, 0)]."""
         q = self.qpos if q is None else np.asarray(q, float)
         origin = np.array([self.config.hinge_xy_m[0] + q[0], self.config.hinge_xy_m[1] + q[1], 0])
-        return _compose(self.T_cam_W, Pose(np.eye(3), origin))
+        return compose_np(self.T_cam_W, Pose(np.eye(3), origin))
 
     def body_twist_cam(self, u: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """(6,) spatial twist [w; v] in the camera frame produced by command u at q:
         d/dt p_cam = w x p_cam + v for every body point."""
         u = np.asarray(u, float)
         F = self.joint_frame(q)
-        R, h = _pose_np(F)
+        R, h = as_numpy(F)
         w = R @ np.array([0.0, 0.0, u[2]])
         v = R @ np.array([u[0], u[1], 0.0]) - np.cross(w, h)
         return np.concatenate([w, v])
@@ -689,7 +522,7 @@ class TShapeWorld:
         """points_body: (N, 3) in B -> (uv (N, 2) pixels, z (N,) metres) at pose T_cam_B
         (default: now)."""
         T = self.body_pose_cam() if T_cam_B is None else T_cam_B
-        R, t = _pose_np(T)
+        R, t = as_numpy(T)
         pc = np.asarray(points_body, float) @ R.T + t
         return project_np(pc, self._intrinsics), pc[:, 2]
 

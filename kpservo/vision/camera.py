@@ -1,4 +1,6 @@
-"""Pinhole camera: intrinsics, projection, back-projection, and the RGB-D frame type.
+"""Pinhole camera at pixel level: projection, back-projection, depth sampling, registration.
+
+The frame types (``Intrinsics``, ``RGBDFrame``, ``SourceTimeout``) live in ``kpservo.rgbd``.
 
 Camera frame is OpenCV's: x right, y down, z forward. Pixels ``(u, v)`` = (column, row) with
 pixel centres at integers. Depth is float32 metres; 0 or NaN means no reading.
@@ -12,107 +14,14 @@ import warnings
 import cv2
 import numpy as np
 
-
-@dataclasses.dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics (no distortion).
-
-    Attributes:
-        fx, fy: focal lengths, pixels.
-        cx, cy: principal point, pixels (pixel centres at integers).
-        width, height: image size, pixels.
-    """
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def __post_init__(self) -> None:
-        if not (self.fx > 0 and self.fy > 0):
-            raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-        if not (self.width > 0 and self.height > 0):
-            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) float64 camera matrix."""
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
-
-    @staticmethod
-    def from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
-        K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise ValueError(f"K must be 3x3, got {K.shape}")
-        return Intrinsics(
-            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height)
-        )
-
-    def as_array(self) -> np.ndarray:
-        """(4,) float32 ``[fx, fy, cx, cy]`` for jitted code."""
-        return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float32)
-
-    def scaled(self, width: int, height: int) -> Intrinsics:
-        """Intrinsics of the same camera resized to ``width × height`` (centres at integers)."""
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(
-            self.fx * sx,
-            self.fy * sy,
-            (self.cx + 0.5) * sx - 0.5,
-            (self.cy + 0.5) * sy - 0.5,
-            int(width),
-            int(height),
-        )
-
-
-class SourceTimeout(TimeoutError):
-    """No frame arrived within the source's timeout: transient, the loop may try again.
-
-    Sources raise this (not a bare ``RuntimeError``) for a missed frame so that a servo loop
-    can tell a dropped frame, which it rides out with the robot stopped, from a source that
-    is gone, which ends the run.
-    """
-
-
-@dataclasses.dataclass(frozen=True)
-class RGBDFrame:
-    """One RGB-D capture.
-
-    Attributes:
-        rgb: (H, W, 3) uint8, RGB order.
-        depth: (H, W) float32 metres, 0 or NaN = no reading; aligned to ``rgb``.
-        intrinsics: of the colour camera (depth is aligned to it).
-        timestamp: seconds, monotonic clock of the source.
-        index: frame counter of the source (0-based).
-    """
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    intrinsics: Intrinsics
-    timestamp: float
-    index: int = 0
-
-    def __post_init__(self) -> None:
-        h, w = self.intrinsics.height, self.intrinsics.width
-        if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.uint8:
-            raise ValueError(
-                f"rgb must be ({h}, {w}, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}"
-            )
-        if self.depth.shape != (h, w):
-            raise ValueError(f"depth must be ({h}, {w}), got {self.depth.shape}")
+from kpservo.geometry.pinhole import back_project_points, project_points
+from kpservo.rgbd import Intrinsics, RGBDFrame, SourceTimeout  # noqa: F401  (the frame types)
 
 
 def project(points: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """points: (N, 3) metres, camera frame -> (N, 2) pixels (u, v). z must be > 0."""
     points = np.asarray(points, dtype=np.float64)
-    z = points[:, 2]
-    return np.stack(
-        [intr.fx * points[:, 0] / z + intr.cx, intr.fy * points[:, 1] / z + intr.cy], axis=1
-    )
+    return project_points(points, intr.fx, intr.fy, intr.cx, intr.cy)
 
 
 def back_project(
@@ -128,9 +37,8 @@ def back_project(
     zs = np.where(valid, z, 0.0)
     u = np.where(valid, uv[:, 0], 0.0)
     v = np.where(valid, uv[:, 1], 0.0)
-    x = (u - intr.cx) / intr.fx * zs
-    y = (v - intr.cy) / intr.fy * zs
-    return np.stack([x, y, zs], axis=1).astype(np.float32), valid
+    P = back_project_points(np.stack([u, v], axis=1), zs, intr.fx, intr.fy, intr.cx, intr.cy)
+    return P.astype(np.float32), valid
 
 
 # --------------------------------------------------------------------------------------------

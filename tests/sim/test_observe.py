@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kpservo.geometry.se3 import Pose
+from kpservo.geometry.se3 import Pose, compose_np, inverse_np
 from kpservo.sim import tshape
 from kpservo.sim.observe import (
     ObsState,
@@ -28,8 +28,8 @@ INTR_A = intrinsics_array(INTR)  # (6,) array: jit/vmap arguments must be arrays
 
 def _pose(q=(0.03, -0.02, 0.5)) -> Pose:
     tilt, az, yaw = CFG.plane_angles_rad()
-    T_cam_W = tshape._inverse(tshape.camera_pose_in_plane(tilt, az, yaw, CFG.camera_distance_m))
-    T = tshape._compose(T_cam_W, tshape.body_pose_plane(np.asarray(q), CFG))
+    T_cam_W = inverse_np(tshape.camera_pose_in_plane(tilt, az, yaw, CFG.camera_distance_m))
+    T = compose_np(T_cam_W, tshape.body_pose_plane(np.asarray(q), CFG))
     return Pose(jnp.asarray(T.R, jnp.float32), jnp.asarray(T.t, jnp.float32))
 
 

@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
+from kpservo.geometry.se2 import integrate as integrate_se2
 from kpservo.pipeline.protocols import Actuator, RGBDSource
-from kpservo.sim.rvr import RVRTwin, RVRTwinConfig, body_velocity, integrate_se2
+from kpservo.sim.rvr import RVRTwin, RVRTwinConfig, body_velocity
 
 IDEAL = RVRTwinConfig(track_asymmetry=0.0, slip=0.0, icr_offset_m=0.0, width=320, height=200)
 

@@ -1,0 +1,76 @@
+"""The simulated camera, in one place: fovy → intrinsics, camera placement, MJCF camera element.
+
+Every sim world (the T-shape, the RVR+ twin) and the MJX world build their camera from here.
+
+Conventions: poses are OpenCV cameras (x right, y down, z forward; ``kpservo.rgbd``). MuJoCo's
+camera has x right, y up and looks along −z, so its frame is the OpenCV one turned by π about
+x: ``R_W_mjcam = R_W_cam @ diag(1, −1, −1)``. That conversion is written here only, in
+``mjcf_camera``, as MJCF's ``xyaxes`` (MuJoCo's x and y axes in W).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+from kpservo.geometry import so3
+from kpservo.geometry.se3 import Pose, as_numpy
+from kpservo.rgbd import Intrinsics
+
+# An OpenCV camera looking straight down −z_W with x_cam = x_W (so y_cam = −y_W): the starting
+# orientation that the placements below tilt and turn.
+LOOK_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def intrinsics_from_fovy(width: int, height: int, fovy_deg: float) -> Intrinsics:
+    """MuJoCo's pinhole for a ``width × height`` image with vertical field of view ``fovy_deg``:
+    fy = (H/2)/tan(fovy/2), fx = fy (square pixels), principal point ((W−1)/2, (H−1)/2) (pixel
+    centres at integers)."""
+    fy = (height / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
+    return Intrinsics(fy, fy, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+
+
+def camera_pose_in_plane(tilt, azimuth, yaw, distance) -> Pose:
+    """T_W_cam (OpenCV camera) for a camera ``distance`` from the plane centre, looking at it.
+
+    The untilted camera looks straight down (−z_W) with x_cam = x_W, y_cam = −y_W, turned by
+    ``yaw`` about its axis; it is then tilted by ``tilt`` about the in-plane axis
+    (−sin az, cos az, 0), which moves it toward the direction ``azimuth``. Radians, metres.
+    NumPy float64 for Python/NumPy angles; JAX (traceable) for JAX angles.
+    """
+    if not isinstance(tilt, jax.Array):
+        axis = np.array([-math.sin(azimuth), math.cos(azimuth), 0.0])
+        R_tilt = so3.axis_angle_matrix(axis / np.linalg.norm(axis), tilt)
+        return Pose(R_tilt @ so3.rot_z(yaw) @ LOOK_DOWN, R_tilt @ np.array([0.0, 0.0, distance]))
+    import jax.numpy as jnp
+
+    axis = jnp.stack([-jnp.sin(azimuth), jnp.cos(azimuth), jnp.zeros_like(azimuth)])
+    R_tilt = so3.axis_angle_matrix(axis, tilt)
+    return Pose(
+        R_tilt @ so3.rot_z(yaw) @ jnp.asarray(LOOK_DOWN), R_tilt @ jnp.array([0.0, 0.0, distance])
+    )
+
+
+def camera_pose_tilted_about_x(tilt: float, yaw: float, height: float) -> Pose:
+    """T_W_cam (NumPy float64) of a camera ``height`` above W's origin looking at it, turned by
+    ``yaw`` about its axis and tilted by ``tilt`` about W's x axis (radians, metres)."""
+    R_tilt = so3.rot_x(tilt)
+    return Pose(R_tilt @ so3.rot_z(yaw) @ LOOK_DOWN, R_tilt @ np.array([0.0, 0.0, height]))
+
+
+def fmt_floats(a) -> str:
+    """Numbers for an MJCF attribute: space-separated, 9 significant digits."""
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
+
+
+def mjcf_camera(T_W_cam: Pose, fovy_deg: float, name: str = "cam") -> str:
+    """The MJCF ``<camera>`` element of an OpenCV camera at T_W_cam (the one place where
+    MuJoCo's camera axes are written: x right, y up)."""
+    R_wc, c = as_numpy(T_W_cam)
+    xyaxes = np.concatenate([R_wc[:, 0], -R_wc[:, 1]])
+    return (
+        f'<camera name="{name}" pos="{fmt_floats(c)}" xyaxes="{fmt_floats(xyaxes)}" '
+        f'fovy="{fovy_deg:.9g}"/>'
+    )
