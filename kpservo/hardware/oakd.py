@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, RGBDFrame, SourceTimeout
+from kpservo.rgbd import Intrinsics, RGBDFrame, SourceTimeout, mm_to_depth
 
 log = logging.getLogger(__name__)
 
@@ -182,7 +182,7 @@ class OakDCamera:
                 f"unexpected frame sizes from the OAK-D: colour {bgr.shape}, depth "
                 f"{depth_mm.shape}, expected ({h}, {w}, 3) and ({h}, {w})"
             )
-        depth = depth_mm.astype(np.float32) * np.float32(1e-3)  # uint16 mm -> m, 0 stays 0
+        depth = mm_to_depth(depth_mm)  # 0 stays 0 = no reading
         frame = RGBDFrame(
             np.ascontiguousarray(bgr[..., ::-1]),
             depth,

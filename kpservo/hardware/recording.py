@@ -36,25 +36,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.rgbd import DEPTH_SCALE_M, Intrinsics, RGBDFrame, depth_to_mm
 
 FORMAT = "kpservo-recording"
 VERSION = 2
 READABLE_VERSIONS = (1, 2)  # version 1: the same layout without the per-document crc32
-DEPTH_SCALE_M = 0.001  # one depth count = 1 mm
-MAX_DEPTH_M = 65.535  # beyond uint16 millimetres: stored as 0 (no reading)
-
-
-def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """(H, W) float metres -> (H, W) uint16 millimetres; 0/NaN/inf/negative/too far -> 0."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    ok = np.isfinite(d) & (d > 0) & (d <= MAX_DEPTH_M)
-    return np.where(ok, np.rint(np.where(ok, d, 0.0) / DEPTH_SCALE_M), 0).astype(np.uint16)
-
-
-def mm_to_depth(depth_mm: np.ndarray) -> np.ndarray:
-    """(H, W) uint16 millimetres -> (H, W) float32 metres (0 stays 0 = no reading)."""
-    return (np.asarray(depth_mm).astype(np.float32) * np.float32(DEPTH_SCALE_M)).astype(np.float32)
 
 
 def canonical_json(record: dict) -> bytes:

@@ -24,14 +24,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from kpservo.hardware.recording import (
-    DEPTH_SCALE_M,
-    FORMAT,
-    READABLE_VERSIONS,
-    canonical_json,
-    mm_to_depth,
-)
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.hardware.recording import FORMAT, READABLE_VERSIONS, canonical_json
+from kpservo.rgbd import DEPTH_SCALE_M, Intrinsics, RGBDFrame, mm_to_depth
 
 
 class RecordingError(ValueError):

@@ -196,10 +196,10 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
     <material name="floor" texture="floor" specular="0" shininess="0" reflectance="0"/>
     <material name="chassis" rgba="0.12 0.12 0.13 1" specular="0" shininess="0"/>
     <material name="tread" rgba="0.05 0.05 0.05 1" specular="0" shininess="0"/>
-    <mesh name="top" vertex="{fmt_floats(plate)}" face="0 1 2 0 2 3" texcoord="{fmt_floats(plate_tc)}"
-          inertia="shell"/>
-    <mesh name="floor" vertex="{fmt_floats(floor)}" face="0 1 2 0 2 3" texcoord="{fmt_floats(floor_tc)}"
-          inertia="shell"/>
+    <mesh name="top" vertex="{fmt_floats(plate)}" face="0 1 2 0 2 3"
+          texcoord="{fmt_floats(plate_tc)}" inertia="shell"/>
+    <mesh name="floor" vertex="{fmt_floats(floor)}" face="0 1 2 0 2 3"
+          texcoord="{fmt_floats(floor_tc)}" inertia="shell"/>
   </asset>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.rgbd import Intrinsics, RGBDFrame, mm_to_depth
 
 _FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(jpg|jpeg|png)$")
 
@@ -49,7 +49,7 @@ def read_depth(path: str | Path, depth_scale: float = 1e-3) -> np.ndarray:
         raise ValueError(f"depth image must have one channel, got shape {raw.shape}: {path}")
     if raw.dtype not in (np.uint16, np.uint8, np.float32):
         raise ValueError(f"unsupported depth dtype {raw.dtype}: {path}")
-    return (raw.astype(np.float32) * np.float32(depth_scale)).astype(np.float32)
+    return mm_to_depth(raw, depth_scale)
 
 
 def read_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:

@@ -13,7 +13,8 @@ import dataclasses
 
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, project
+from kpservo.rgbd import Intrinsics
+from kpservo.vision.camera import project
 
 
 def _np_pose(pose) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame, depth_to_mm
 
 
 class RerunLogger:
@@ -69,8 +69,7 @@ class RerunLogger:
             # JPEG for colour and millimetre uint16 for depth keep a 400-frame run ~20 MB.
             self.rec.log("camera/rgb", rr.Image(frame.rgb).compress(jpeg_quality=85))
             if step % (5 * self.image_every) == 0:
-                depth_mm = np.nan_to_num(frame.depth, nan=0.0) * 1000.0
-                depth_mm = np.clip(depth_mm, 0, 65535).astype(np.uint16)
+                depth_mm = depth_to_mm(frame.depth)
                 self.rec.log("camera/depth", rr.DepthImage(depth_mm, meter=1000.0))
         if uv is not None and len(uv):
             self.rec.log("camera/rgb/keypoints", rr.Points2D(np.asarray(uv), radii=2.0))

@@ -17,13 +17,11 @@ from kpservo.hardware.recording import (
     Recorder,
     RecordingActuator,
     RecordingSource,
-    depth_to_mm,
-    mm_to_depth,
     with_crc,
 )
 from kpservo.hardware.replay import EndOfRecording, RecordingError, ReplaySource
 from kpservo.pipeline.protocols import RGBDSource
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.rgbd import Intrinsics, RGBDFrame, depth_to_mm, mm_to_depth
 
 INTR = Intrinsics(50.0, 52.0, 15.5, 11.5, 32, 24)
 
@@ -208,7 +206,7 @@ CHILD = textwrap.dedent(
     """
     import sys, numpy as np
     from kpservo.hardware.recording import Recorder
-    from kpservo.vision.camera import Intrinsics, RGBDFrame
+    from kpservo.rgbd import Intrinsics, RGBDFrame
     intr = Intrinsics(300.0, 300.0, 159.5, 99.5, 320, 200)
     rng = np.random.default_rng(0)
     rec = Recorder(sys.argv[1], intr, background=sys.argv[2] == "1")
