@@ -192,6 +192,19 @@ def _not_collinear(X: jnp.ndarray, w: jnp.ndarray, tol: float) -> jnp.ndarray:
     return (tr > 0) & (_second_invariant(C) > (tol * tol) * tr * tr)
 
 
+def usable(w: jnp.ndarray, P: jnp.ndarray, Q: jnp.ndarray) -> jnp.ndarray:
+    """(N,) bool: correspondences a fit may use: positive, finite weight and finite points.
+
+    A non-finite weight counts as unused: √inf or inf·0 would poison the fit.
+    """
+    return (
+        (w > 0)
+        & jnp.isfinite(w)
+        & jnp.all(jnp.isfinite(P), axis=1)
+        & jnp.all(jnp.isfinite(Q), axis=1)
+    )
+
+
 def kabsch_umeyama(
     P: jnp.ndarray,
     Q: jnp.ndarray,
@@ -235,12 +248,7 @@ def kabsch_umeyama(
         if w.shape != (n,):
             raise ValueError(f"weights must be ({n},), got {w.shape}")
 
-    use = (
-        (w > 0)
-        & jnp.isfinite(w)
-        & jnp.all(jnp.isfinite(P), axis=1)
-        & jnp.all(jnp.isfinite(Q), axis=1)
-    )
+    use = usable(w, P, Q)
     # Mask before multiplying: 0 * NaN is NaN.
     w = jnp.where(use, w, 0.0)
     P = jnp.where(use[:, None], P, 0.0)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass
 from kpservo.geometry import so3
+from kpservo.geometry.kabsch import usable
 from kpservo.geometry.se3 import Pose
 
 _HIGHEST = jax.lax.Precision.HIGHEST  # GPU float32 matmuls default to TF32 (~1e-3)
@@ -130,13 +131,7 @@ def refine_pose_ray_aware(
         raise ValueError(f"mask must be ({P.shape[0]},), got {mask.shape}")
     dtype = jnp.result_type(P.dtype, Q.dtype, jnp.float32)
     w = mask.astype(dtype)
-    # A non-finite weight counts as unused (as in kabsch_umeyama): √inf would poison the cost.
-    use = (
-        (w > 0)
-        & jnp.isfinite(w)
-        & jnp.all(jnp.isfinite(P), axis=1)
-        & jnp.all(jnp.isfinite(Q), axis=1)
-    )
+    use = usable(w, P, Q)
     w = jnp.where(use, w, 0.0)
     P = jnp.where(use[:, None], P.astype(dtype), jnp.array([0.0, 0.0, 1.0], dtype))
     Q = jnp.where(use[:, None], Q.astype(dtype), jnp.array([0.0, 0.0, 1.0], dtype))

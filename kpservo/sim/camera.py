@@ -74,3 +74,18 @@ def mjcf_camera(T_W_cam: Pose, fovy_deg: float, name: str = "cam") -> str:
         f'<camera name="{name}" pos="{fmt_floats(c)}" xyaxes="{fmt_floats(xyaxes)}" '
         f'fovy="{fovy_deg:.9g}"/>'
     )
+
+
+def mjcf_render_settings(
+    width: int, height: int, near_m: float, far_m: float, samples: int, shadow_px: int = 0
+) -> str:
+    """The MJCF ``<statistic>`` and ``<visual>`` blocks of an offscreen ``width × height``
+    camera: clip planes (metres), MSAA samples, shadow map size (0 = no shadows), and a dim
+    headlight so textures read the same at any camera pose."""
+    return f"""<statistic extent="1" center="0 0 0"/>
+  <visual>
+    <global offwidth="{width}" offheight="{height}"/>
+    <map znear="{near_m:.9g}" zfar="{far_m:.9g}"/>
+    <quality shadowsize="{shadow_px}" offsamples="{samples}"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.2 0.2 0.2" specular="0 0 0"/>
+  </visual>"""

@@ -17,12 +17,15 @@ import functools
 import os
 import string
 from pathlib import Path
+from typing import Self
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from kpservo.rgbd import RGBDFrame  # noqa: E402
 
 # --------------------------------------------------------------------------------------------
 # Procedural textures
@@ -337,3 +340,37 @@ class RGBDRenderer:
             self.close()
         except Exception:
             pass
+
+
+class RenderedWorld:
+    """Capture plumbing shared by the sim worlds (T-shape, RVR+ twin).
+
+    A subclass sets ``model``, ``data``, ``camera_id``, ``config`` (``width``/``height``),
+    ``_intrinsics``, ``_noise`` (DepthNoise), ``_rng`` and ``_frame_index``, and starts with
+    ``_renderer = None``: the renderer is created on the first capture (no GL context until a
+    frame is asked for) and released by ``close``.
+    """
+
+    _renderer: RGBDRenderer | None = None
+
+    def _render_frame(self, timestamp: float, noisy: bool) -> RGBDFrame:
+        """RGB and metric z-depth now (the world's depth noise unless ``noisy`` is False)."""
+        if self._renderer is None:
+            self._renderer = RGBDRenderer(self.model, self.config.width, self.config.height)
+        rgb, depth = self._renderer.render(self.data, self.camera_id)
+        if noisy:
+            depth = apply_depth_noise(depth, self._noise, self._rng)
+        frame = RGBDFrame(rgb, depth, self._intrinsics, timestamp, self._frame_index)
+        self._frame_index += 1
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

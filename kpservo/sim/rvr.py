@@ -49,6 +49,7 @@ from kpservo.sim.camera import (  # noqa: E402
     fmt_floats,
     intrinsics_from_fovy,
     mjcf_camera,
+    mjcf_render_settings,
 )
 
 
@@ -182,13 +183,11 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
 <mujoco model="rvr_twin">
   <compiler angle="degree" inertiafromgeom="false"/>
   <option gravity="0 0 0"><flag contact="disable"/></option>
-  <statistic extent="1" center="0 0 0"/>
-  <visual>
-    <global offwidth="{config.width}" offheight="{config.height}"/>
-    <map znear="{config.near_m:.9g}" zfar="{config.far_m:.9g}"/>
-    <quality shadowsize="0" offsamples="{config.antialias_samples}"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.2 0.2 0.2" specular="0 0 0"/>
-  </visual>
+  {
+        mjcf_render_settings(
+            config.width, config.height, config.near_m, config.far_m, config.antialias_samples
+        )
+    }
   <asset>
     <texture name="top" type="2d" file="top.png"/>
     <texture name="floor" type="2d" file="floor.png"/>
@@ -230,7 +229,7 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
     return xml, assets
 
 
-class RVRTwin:
+class RVRTwin(_render.RenderedWorld):
     """The RVR+ twin: ``RGBDSource`` (``intrinsics``, ``capture``, ``close``) and ``Actuator``
     (``num_inputs = 2``, ``apply(u=[v m/s, w rad/s], dt)``, ``stop``).
 
@@ -305,25 +304,7 @@ class RVRTwin:
 
     def capture(self, noisy: bool = True) -> RGBDFrame:
         """Render now: RGB and metric z-depth (the config's depth noise unless noisy=False)."""
-        if self._renderer is None:
-            self._renderer = _render.RGBDRenderer(self.model, self.config.width, self.config.height)
-        rgb, depth = self._renderer.render(self.data, self.camera_id)
-        if noisy:
-            depth = _render.apply_depth_noise(depth, self._noise, self._rng)
-        frame = RGBDFrame(rgb, depth, self._intrinsics, self._time, self._frame_index)
-        self._frame_index += 1
-        return frame
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __enter__(self) -> RVRTwin:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        return self._render_frame(self._time, noisy)
 
     # ---- ground truth ----------------------------------------------------------------------
     @property

@@ -338,7 +338,7 @@ def build_model(config: TShapeConfig, T_W_cam: Pose) -> mujoco.MjModel:
 # --------------------------------------------------------------------------------------------
 
 
-class TShapeWorld:
+class TShapeWorld(_render.RenderedWorld):
     """A T-shape on two slides and a hinge, seen by an overhead RGB-D camera.
 
     Implements ``RGBDSource`` (``intrinsics``, ``capture``, ``close``) and ``Actuator``
@@ -451,25 +451,7 @@ class TShapeWorld:
         unless ``noisy=False``). With MSAA on (``antialias_samples`` > 0) a pixel on a depth
         edge reads one of the two surfaces (the resolve picks one sample); interior pixels
         are exact (top face: micrometres from the true plane)."""
-        if self._renderer is None:
-            self._renderer = _render.RGBDRenderer(self.model, self.config.width, self.config.height)
-        rgb, depth = self._renderer.render(self.data, self.camera_id)
-        if noisy:
-            depth = _render.apply_depth_noise(depth, self._noise, self._rng)
-        frame = RGBDFrame(rgb, depth, self._intrinsics, float(self.data.time), self._frame_index)
-        self._frame_index += 1
-        return frame
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __enter__(self) -> TShapeWorld:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        return self._render_frame(float(self.data.time), noisy)
 
     # ---- ground truth ----------------------------------------------------------------------
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from kpservo.geometry.se3 import Pose
 from kpservo.sim import render as _render
-from kpservo.sim.camera import fmt_floats, mjcf_camera
+from kpservo.sim.camera import fmt_floats, mjcf_camera, mjcf_render_settings
 
 
 def _top_mesh(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -82,13 +82,16 @@ def build_mjcf(config, T_W_cam: Pose, outline: np.ndarray) -> tuple[str, dict[st
   <option timestep="{config.timestep_s:.9g}" gravity="0 0 0" integrator="implicitfast">
     <flag contact="disable"/>
   </option>
-  <statistic extent="1" center="0 0 0"/>
-  <visual>
-    <global offwidth="{config.width}" offheight="{config.height}"/>
-    <map znear="{config.near_m:.9g}" zfar="{config.far_m:.9g}"/>
-    <quality shadowsize="{4096 if config.shadows else 0}" offsamples="{config.antialias_samples}"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.2 0.2 0.2" specular="0 0 0"/>
-  </visual>
+  {
+        mjcf_render_settings(
+            config.width,
+            config.height,
+            config.near_m,
+            config.far_m,
+            config.antialias_samples,
+            4096 if config.shadows else 0,
+        )
+    }
   <asset>
     <texture name="top" type="2d" file="top.png"/>
     <texture name="background" type="2d" file="background.png"/>

@@ -11,6 +11,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
+    """Lay out, write and close a matplotlib figure; -> its path."""
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def servo_error_plot(
     path: str | Path,
     runs: dict[str, tuple[np.ndarray, np.ndarray]],
@@ -37,11 +46,7 @@ def servo_error_plot(
     axes[0, 0].legend(loc="upper right")
     axes[0, 0].set_title(title)
     axes[-1, 0].set_xlabel("control step k")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def singular_value_plot(
@@ -64,8 +69,4 @@ def singular_value_plot(
     fig.suptitle(
         f"PCA of the identification poses (rank threshold {ratio_threshold:g})", fontsize=10
     )
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

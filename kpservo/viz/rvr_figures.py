@@ -14,6 +14,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from kpservo.viz.figures import save_figure  # noqa: E402
+
 LABELS = {"xfeat+rotref": "XFeat+RotRef", "lk": "LK", "sift": "SIFT",
           "lk_anchored": "LK (anchored)", "cotracker3": "CoTracker3"}  # fmt: skip
 
@@ -70,11 +72,7 @@ def trajectories_figure(
             ax.set_ylim(v1, v0)
             ax.set_title(f"{label(method)}: {kind}", fontsize=9)
     fig.suptitle(f"{n_best} best keypoint trajectories per method (over I_0)", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def svd_figure(
@@ -116,11 +114,7 @@ def svd_figure(
         bx.set_title(f"SVD of the 3×T matrix of {what}", fontsize=9)
         bx.legend(fontsize=8)
         bx.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def ratio_overview_figure(
@@ -142,11 +136,7 @@ def ratio_overview_figure(
         ax.set_title(f"{kind} sequences", fontsize=9)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def planar_figure(path: str | Path, states: np.ndarray, goal: np.ndarray, segments: np.ndarray,
@@ -173,8 +163,4 @@ def planar_figure(path: str | Path, states: np.ndarray, goal: np.ndarray, segmen
     ax.set_ylabel("y [m]")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

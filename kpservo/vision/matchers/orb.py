@@ -9,10 +9,8 @@ from kpservo.vision.matchers.protocol import (
     Features,
     MatcherBase,
     Matches,
-    check_mask,
-    mask_keep,
+    detect_opencv,
     mutual_nearest,
-    to_gray,
 )
 
 
@@ -41,16 +39,7 @@ class OrbMatcher(MatcherBase):
         self._orb = cv2.ORB_create(nfeatures=self.max_features, fastThreshold=fast_threshold)
 
     def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
-        gray = to_gray(image)
-        h, w = gray.shape
-        mask = check_mask(mask, (h, w))
-        cv_mask = None if mask is None else mask.astype(np.uint8) * 255
-        kps, desc = self._orb.detectAndCompute(gray, cv_mask)
-        if desc is None or len(kps) == 0:
-            return Features.empty((w, h), 32, np.uint8)
-        kpts = np.array([k.pt for k in kps], np.float32)
-        scores = np.array([k.response for k in kps], np.float32)
-        return Features(kpts, desc, scores, (w, h)).subset(mask_keep(kpts, mask))
+        return detect_opencv(self._orb, image, mask, np.uint8)
 
     def match_features(self, f0: Features, f1: Features) -> Matches:
         if len(f0) == 0 or len(f1) == 0:

@@ -112,25 +112,6 @@ class Matcher(Protocol):
     def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
         """image: (H, W, 3) uint8 RGB or (H, W) uint8 grey; mask: (H, W) bool, detections
         kept only where True (None = whole image)."""
-        ...
-
-    def match_features(self, f0: Features, f1: Features) -> Matches: ...
-
-    def match(
-        self,
-        image0: np.ndarray,
-        image1: np.ndarray,
-        mask0: np.ndarray | None = None,
-        mask1: np.ndarray | None = None,
-    ) -> Matches: ...
-
-
-class MatcherBase:
-    """Shared plumbing: ``match`` = ``detect`` twice + ``match_features``."""
-
-    name = "base"
-
-    def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
         raise NotImplementedError
 
     def match_features(self, f0: Features, f1: Features) -> Matches:
@@ -144,6 +125,30 @@ class MatcherBase:
         mask1: np.ndarray | None = None,
     ) -> Matches:
         return self.match_features(self.detect(image0, mask0), self.detect(image1, mask1))
+
+
+class MatcherBase(Matcher):
+    """Shared plumbing: ``match`` = ``detect`` twice + ``match_features`` (the protocol's own
+    ``match``); subclasses implement ``detect`` and ``match_features``."""
+
+    name = "base"
+
+
+def detect_opencv(detector, image: np.ndarray, mask: np.ndarray | None, desc_dtype) -> Features:
+    """Features of an OpenCV ``Feature2D`` (SIFT, ORB): detect and describe once, keep what
+    lies in ``mask``. Descriptors are cast to ``desc_dtype`` (float32 for L2, uint8 for
+    Hamming); OpenCV keypoint coordinates already use integer pixel centres."""
+    gray = to_gray(image)
+    h, w = gray.shape
+    mask = check_mask(mask, (h, w))
+    cv_mask = None if mask is None else mask.astype(np.uint8) * 255
+    kps, desc = detector.detectAndCompute(gray, cv_mask)
+    if desc is None or len(kps) == 0:
+        return Features.empty((w, h), detector.descriptorSize(), desc_dtype)
+    kpts = np.array([k.pt for k in kps], np.float32)
+    scores = np.array([k.response for k in kps], np.float32)
+    f = Features(kpts, desc.astype(desc_dtype), scores, (w, h))
+    return f.subset(mask_keep(kpts, mask))
 
 
 # ---- helpers shared by the implementations ----

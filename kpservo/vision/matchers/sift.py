@@ -9,9 +9,7 @@ from kpservo.vision.matchers.protocol import (
     Features,
     MatcherBase,
     Matches,
-    check_mask,
-    mask_keep,
-    to_gray,
+    detect_opencv,
 )
 
 # FLANN kd-tree parameters as in the OpenCV feature-matching tutorial (FLANN_INDEX_KDTREE = 1).
@@ -61,18 +59,7 @@ class SiftMatcher(MatcherBase):
         )
 
     def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
-        gray = to_gray(image)
-        h, w = gray.shape
-        mask = check_mask(mask, (h, w))
-        cv_mask = None if mask is None else mask.astype(np.uint8) * 255
-        kps, desc = self._sift.detectAndCompute(gray, cv_mask)
-        if desc is None or len(kps) == 0:
-            return Features.empty((w, h), 128)
-        kpts = np.array([k.pt for k in kps], np.float32)
-        # OpenCV keypoint coordinates already use integer pixel centres.
-        scores = np.array([k.response for k in kps], np.float32)
-        f = Features(kpts, desc.astype(np.float32), scores, (w, h))
-        return f.subset(mask_keep(kpts, mask))
+        return detect_opencv(self._sift, image, mask, np.float32)
 
     def _knn(self, d0: np.ndarray, d1: np.ndarray, k: int):
         if self.index == "bf":
