@@ -16,7 +16,6 @@ import dataclasses
 import functools
 import os
 import string
-from pathlib import Path
 from typing import Self
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -26,6 +25,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kpservo.rgbd import RGBDFrame  # noqa: E402
+from kpservo.sim.camera import fmt_floats  # noqa: E402
+from kpservo.vision.io import read_rgb  # noqa: E402
 
 # --------------------------------------------------------------------------------------------
 # Procedural textures
@@ -132,16 +133,30 @@ def texture_png(seed: int, size: int, style: str, texel_m: float) -> bytes:
     return _png_cached(int(seed), int(size), str(style), float(texel_m))
 
 
+def mjcf_textured_mesh(
+    name: str, verts: np.ndarray, faces: np.ndarray, texcoord: np.ndarray
+) -> str:
+    """MJCF asset lines of one flat textured mesh: its ``<texture>`` (file ``{name}.png`` among
+    the model's assets), a matte ``<material>`` and the ``<mesh>`` (vertices (V, 3) metres,
+    faces (F, 3) indices, texcoords (V, 2)), all three named ``name``."""
+    return (
+        f'<texture name="{name}" type="2d" file="{name}.png"/>\n'
+        f'    <material name="{name}" texture="{name}" specular="0" shininess="0" '
+        'reflectance="0"/>\n'
+        f'    <mesh name="{name}" vertex="{fmt_floats(verts)}" '
+        f'face="{fmt_floats(np.asarray(faces, float))}"\n'
+        f'          texcoord="{fmt_floats(texcoord)}" inertia="shell"/>'
+    )
+
+
 def load_texture_file(path: str | os.PathLike) -> bytes:
     """PNG bytes of an image file for use as a MuJoCo texture. Raises ValueError with the path
     when the file is missing or is not a readable image."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"texture file not found: {p}")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"texture file is not a readable image: {p}")
-    ok, buf = cv2.imencode(".png", img)
+    try:
+        rgb = read_rgb(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise ValueError(f"texture file not found or not an image: {e}") from e
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
     assert ok
     return buf.tobytes()
 
@@ -345,13 +360,22 @@ class RGBDRenderer:
 class RenderedWorld:
     """Capture plumbing shared by the sim worlds (T-shape, RVR+ twin).
 
-    A subclass sets ``model``, ``data``, ``camera_id``, ``config`` (``width``/``height``),
-    ``_intrinsics``, ``_noise`` (DepthNoise), ``_rng`` and ``_frame_index``, and starts with
-    ``_renderer = None``: the renderer is created on the first capture (no GL context until a
-    frame is asked for) and released by ``close``.
+    A subclass sets ``config`` (``width``, ``height``, ``depth_noise()``), ``_intrinsics``,
+    ``_rng`` and ``_frame_index``, and hands its compiled model to ``_load_model``. The renderer
+    is created on the first capture (no GL context until a frame is asked for) and released by
+    ``close``.
     """
 
     _renderer: RGBDRenderer | None = None
+
+    def _load_model(self, model: mujoco.MjModel, body: str) -> None:
+        """Take the compiled world: its data, the camera "cam", the body ``body``, the noise."""
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam")
+        self.body_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        self._renderer = None
+        self._noise = self.config.depth_noise()
 
     def _render_frame(self, timestamp: float, noisy: bool) -> RGBDFrame:
         """RGB and metric z-depth now (the world's depth noise unless ``noisy`` is False)."""

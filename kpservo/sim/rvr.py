@@ -46,7 +46,6 @@ from kpservo.rgbd import Intrinsics, RGBDFrame  # noqa: E402
 from kpservo.sim import render as _render  # noqa: E402
 from kpservo.sim.camera import (  # noqa: E402
     camera_pose_tilted_about_x,
-    fmt_floats,
     intrinsics_from_fovy,
     mjcf_camera,
     mjcf_render_settings,
@@ -179,26 +178,19 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
     tread_w = config.width_m - config.track_width_m  # tread width, so centre lines = track
     tread_h = 0.42 * H
     chassis_h = H - 0.004
+    settings = mjcf_render_settings(
+        config.width, config.height, config.near_m, config.far_m, config.antialias_samples
+    )
     xml = f"""
 <mujoco model="rvr_twin">
   <compiler angle="degree" inertiafromgeom="false"/>
   <option gravity="0 0 0"><flag contact="disable"/></option>
-  {
-        mjcf_render_settings(
-            config.width, config.height, config.near_m, config.far_m, config.antialias_samples
-        )
-    }
+  {settings}
   <asset>
-    <texture name="top" type="2d" file="top.png"/>
-    <texture name="floor" type="2d" file="floor.png"/>
-    <material name="top" texture="top" specular="0" shininess="0" reflectance="0"/>
-    <material name="floor" texture="floor" specular="0" shininess="0" reflectance="0"/>
+    {_render.mjcf_textured_mesh("top", plate, [[0, 1, 2], [0, 2, 3]], plate_tc)}
+    {_render.mjcf_textured_mesh("floor", floor, [[0, 1, 2], [0, 2, 3]], floor_tc)}
     <material name="chassis" rgba="0.12 0.12 0.13 1" specular="0" shininess="0"/>
     <material name="tread" rgba="0.05 0.05 0.05 1" specular="0" shininess="0"/>
-    <mesh name="top" vertex="{fmt_floats(plate)}" face="0 1 2 0 2 3"
-          texcoord="{fmt_floats(plate_tc)}" inertia="shell"/>
-    <mesh name="floor" vertex="{fmt_floats(floor)}" face="0 1 2 0 2 3"
-          texcoord="{fmt_floats(floor_tc)}" inertia="shell"/>
   </asset>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"
@@ -247,12 +239,7 @@ class RVRTwin(_render.RenderedWorld):
         self.T_W_cam = config.camera_pose_world()
         self.T_cam_W = inverse_np(self.T_W_cam)
         xml, assets = build_mjcf(config)
-        self.model = mujoco.MjModel.from_xml_string(xml, assets)
-        self.data = mujoco.MjData(self.model)
-        self.camera_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "cam")
-        self.body_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "rvr")
-        self._renderer: _render.RGBDRenderer | None = None
-        self._noise = config.depth_noise()
+        self._load_model(mujoco.MjModel.from_xml_string(xml, assets), "rvr")
         self.reset()
 
     # ---- RGBDSource / Actuator -------------------------------------------------------------

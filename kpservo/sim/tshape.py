@@ -363,17 +363,12 @@ class TShapeWorld(_render.RenderedWorld):
             what=f"plane (tilt {math.degrees(tilt):.1f} deg, azimuth {math.degrees(az):.1f} deg)",
         )
         self._intrinsics = config.intrinsics()
-        self.model = build_model(config, self.T_W_cam)
-        self.data = mujoco.MjData(self.model)
-        self.camera_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "cam")
-        self.body_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tshape")
+        self._load_model(build_model(config, self.T_W_cam), "tshape")
         self.geom_ids = {
             n: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, n)
             for n in ("top", "bar", "stem", "background")
         }
         self.joint_range = np.asarray(self.model.jnt_range, float).copy()  # (3, 2)
-        self._renderer: _render.RGBDRenderer | None = None
-        self._noise = config.depth_noise()
         self.reset()
 
     # ---- RGBDSource / Actuator -------------------------------------------------------------

@@ -6,7 +6,7 @@ import numpy as np
 
 from kpservo.geometry.se3 import Pose
 from kpservo.sim import render as _render
-from kpservo.sim.camera import fmt_floats, mjcf_camera, mjcf_render_settings
+from kpservo.sim.camera import mjcf_camera, mjcf_render_settings
 
 
 def _top_mesh(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -76,32 +76,25 @@ def build_mjcf(config, T_W_cam: Pose, outline: np.ndarray) -> tuple[str, dict[st
     hr = config.hinge_range_deg
     r = config.slide_range_m
     box_h = (th - _BOX_GAP_M) / 2
+    settings = mjcf_render_settings(
+        config.width,
+        config.height,
+        config.near_m,
+        config.far_m,
+        config.antialias_samples,
+        4096 if config.shadows else 0,
+    )
     xml = f"""
 <mujoco model="tshape">
   <compiler angle="degree" inertiafromgeom="false"/>
   <option timestep="{config.timestep_s:.9g}" gravity="0 0 0" integrator="implicitfast">
     <flag contact="disable"/>
   </option>
-  {
-        mjcf_render_settings(
-            config.width,
-            config.height,
-            config.near_m,
-            config.far_m,
-            config.antialias_samples,
-            4096 if config.shadows else 0,
-        )
-    }
+  {settings}
   <asset>
-    <texture name="top" type="2d" file="top.png"/>
-    <texture name="background" type="2d" file="background.png"/>
-    <material name="top" texture="top" specular="0" shininess="0" reflectance="0"/>
-    <material name="background" texture="background" specular="0" shininess="0" reflectance="0"/>
+    {_render.mjcf_textured_mesh("top", verts, faces, tc)}
+    {_render.mjcf_textured_mesh("background", bg_verts, [[0, 1, 2], [0, 2, 3]], bg_tc)}
     <material name="side" rgba="0.25 0.25 0.27 1" specular="0" shininess="0"/>
-    <mesh name="top" vertex="{fmt_floats(verts)}" face="{fmt_floats(faces.astype(float))}"
-          texcoord="{fmt_floats(tc)}" inertia="shell"/>
-    <mesh name="background" vertex="{fmt_floats(bg_verts)}" face="0 1 2 0 2 3"
-          texcoord="{fmt_floats(bg_tc)}" inertia="shell"/>
   </asset>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"

@@ -75,6 +75,16 @@ def trajectories_figure(
     return save_figure(fig, path, dpi=110)
 
 
+def _ratio_axes(ax, ratio_threshold: float, ylabel: str, title: str) -> None:
+    """σ1/σ2 axes: log scale, the rank-1 threshold as a dashed red line, legend, grid."""
+    ax.axhline(ratio_threshold, color="tab:red", ls="--", lw=1, label="rank-1 threshold")
+    ax.set_yscale("log")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+
+
 def svd_figure(
     path: str | Path, results: dict[str, dict[str, object]], ratio_threshold: float = 10.0
 ) -> Path:
@@ -107,13 +117,8 @@ def svd_figure(
         ax.set_title(f"{kind} sequence", fontsize=9)
         bars = bx.bar(np.arange(len(names)), ratios, color="tab:blue")
         bx.bar_label(bars, [f"{x:.1f}" for x in ratios], fontsize=8)
-        bx.axhline(ratio_threshold, color="tab:red", ls="--", lw=1, label="rank-1 threshold")
         bx.set_xticks(np.arange(len(names)), names)
-        bx.set_yscale("log")
-        bx.set_ylabel("σ1/σ2")
-        bx.set_title(f"SVD of the 3×T matrix of {what}", fontsize=9)
-        bx.legend(fontsize=8)
-        bx.grid(alpha=0.3, axis="y")
+        _ratio_axes(bx, ratio_threshold, "σ1/σ2", f"SVD of the 3×T matrix of {what}")
     return save_figure(fig, path, dpi=110)
 
 
@@ -129,13 +134,8 @@ def ratio_overview_figure(
         for j, m in enumerate(methods):
             r = np.asarray(ratios[kind][m], float)
             ax.bar(np.arange(len(r)) + j * width, r, width, label=label(m))
-        ax.axhline(ratio_threshold, color="tab:red", ls="--", lw=1)
-        ax.set_yscale("log")
         ax.set_xlabel("sequence")
-        ax.set_ylabel("σ1/σ2 (active DoF)")
-        ax.set_title(f"{kind} sequences", fontsize=9)
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3, axis="y")
+        _ratio_axes(ax, ratio_threshold, "σ1/σ2 (active DoF)", f"{kind} sequences")
     return save_figure(fig, path, dpi=110)
 
 
