@@ -9,7 +9,7 @@ Sections (each figure beside its baseline, measured in the same run):
   batched    B=4096 × N=256 × H=128 in one vmapped call vs a per-problem loop, with the floor
   solvers    Kabsch rotation solvers (horn_power / horn / svd), batched, time and accuracy
   scoring    hypothesis scoring as the 16-feature product vs materialising (H, N, 3)
-  refine     ray-aware Gauss–Newton vs plain KU on a tilted plane (issue 6 item 5)
+  refine     ray-aware Gauss–Newton vs plain KU on a tilted plane
 Open3D rows are skipped with a note when open3d is not importable (pip install open3d==0.20.0).
 Runs on CPU and, unchanged, on a CUDA GPU if JAX sees one.
 """

@@ -1,4 +1,4 @@
-"""Figures for identification, the input map and the PD loop (issue 3) on synthetic poses.
+"""Figures for identification, the input map and the PD loop on synthetic poses.
 
     python scripts/report_identify.py [--worlds 1000] [--seeds 20] [--out PATH.json]
 

@@ -1,4 +1,4 @@
-"""Acceptance run of the end-to-end T-shape PBVS over many seeds (issue 6).
+"""Acceptance run of the end-to-end T-shape PBVS over many seeds.
 
 Each seed draws a plane orientation, a start and a goal; the full pixel-level pipeline runs
 (identification, SIFT goal/start matching, anchored-LK servo) beside the ground-truth-pose

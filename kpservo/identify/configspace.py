@@ -36,8 +36,9 @@ from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import Pose, so3
 
 # Defaults of the noise floor (RMS amplitude of the centred samples along one principal
-# direction). Chosen between KU pose noise (≈ 1 mm / 0.1° per axis, MEASURED.md) and the
-# smallest motion that must be found (2 cm / 3° RMS): ~4× margin on either side.
+# direction). Chosen between KU pose noise (≈ 1 mm / 0.1° per axis on synthetic planes,
+# scripts/bench_geometry.py) and the smallest motion that must be found (2 cm / 3° RMS):
+# ~4× margin on either side.
 DEFAULT_NOISE_FLOOR_T_M = 5e-3
 DEFAULT_NOISE_FLOOR_R_RAD = 1e-2  # 0.57°
 # The paper's rank threshold: σ_d / σ_{d+1} ≥ 10 (Section III-B).
@@ -217,7 +218,7 @@ def _rank(sv: jnp.ndarray, rms: jnp.ndarray, ratio_threshold: float, floor: floa
 def _solve_pivot(R, t, w, ref_centroid, criterion, reg_rel, reg_abs, inputs=None):
     """p* = argmin_p Σ_k w_k ‖e_k(p)‖² + λ ‖p − c_ref‖² (linear least squares in p).
 
-    criterion "displacement" (the issue's formula): e_k = τ_k(p) = t_k + (R_k − I) p.
+    criterion "displacement" (the direct formula): e_k = τ_k(p) = t_k + (R_k − I) p.
     criterion "increment": e_k = τ_{k+1} − τ_k = (t_{k+1} − t_k) + (R_{k+1} − R_k) p, the per-step
     motion of the point. With a random exploration policy positions are random walks, and two
     independent random walks are correlated over a finite sequence (spurious regression): the

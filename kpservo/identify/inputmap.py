@@ -223,7 +223,16 @@ def _report_masked(
     return replace(fit, M=M, ok=fit.ok & (fit.num_samples >= need))
 
 
-def _options(smoothing, robust, huber_delta, max_cond, min_samples, rank_tol) -> dict:
+def _options(
+    smoothing: int = 0,
+    robust: bool = False,
+    huber_delta: float | None = None,
+    max_cond: float = DEFAULT_MAX_COND,
+    min_samples: int | None = None,
+    rank_tol: float = 1e-5,
+) -> dict:
+    """The fit options (documented at ``fit_input_map_report``) with their defaults, as plain
+    values (static under jit); an unknown option raises TypeError with its name."""
     return dict(
         smoothing=int(smoothing or 0),
         robust=bool(robust),
@@ -240,12 +249,7 @@ def fit_input_map_report(
     dt: float,
     *,
     valid: jnp.ndarray | None = None,
-    smoothing: int = 0,
-    robust: bool = False,
-    huber_delta: float | None = None,
-    max_cond: float = DEFAULT_MAX_COND,
-    min_samples: int | None = None,
-    rank_tol: float = 1e-5,
+    **options,
 ) -> InputMapFit:
     """Least-squares fit of ``(q_{k+1} − q_k)/dt = M u_k`` with diagnostics (jittable).
 
@@ -256,17 +260,19 @@ def fit_input_map_report(
         valid: (T,) bool, steps to use (both ends valid); default all. Unused steps (and a
             q sample whose both steps are unused) may hold NaN/inf; used ones may not (then
             ``M`` is not finite and ``ok`` is False).
+
+    Options (keywords):
         smoothing: moving-average window (steps) applied to both q̇ and u; 0/1 = none.
         robust: Huber loss by IRLS (``huber_delta`` in q/s; default 2 × median residual norm).
         max_cond: largest acceptable condition number of the equilibrated inputs.
         min_samples: fewest samples for ``ok`` (default 2·m: at least twice the unknowns per row).
-        rank_tol: relative singular-value tolerance for the rank.
+        rank_tol: relative singular-value tolerance for the rank (default 1e-5).
 
     Returns:
         InputMapFit with ``M`` (d, m).
     """
-    q, u = _check(q, u, dt, smoothing)
-    opts = _options(smoothing, robust, huber_delta, max_cond, min_samples, rank_tol)
+    opts = _options(**options)
+    q, u = _check(q, u, dt, opts["smoothing"])
     return _report(q, u, dt, valid, **opts)
 
 
@@ -309,12 +315,7 @@ def fit_input_map_masked(
     dt: float,
     *,
     valid: jnp.ndarray | None = None,
-    smoothing: int = 0,
-    robust: bool = False,
-    huber_delta: float | None = None,
-    max_cond: float = DEFAULT_MAX_COND,
-    min_samples: int | None = None,
-    rank_tol: float = 1e-5,
+    **options,
 ) -> InputMapFit:
     """Fixed-shape fit for batches (vmap over worlds with different discovered dimensions).
 
@@ -322,13 +323,14 @@ def fit_input_map_masked(
     slots (inputs of inactive slots ignored), mask: (6,) bool (``ConfigSpace.mask``), dt
     seconds. Returns InputMapFit with M (6, 6): the fitted block on active rows × active
     columns, identity on inactive diagonal entries, zeros elsewhere (so ``M⁻¹`` exists and
-    leaves inactive slots at 0). ``min_samples`` defaults to 2 × the number of active inputs.
+    leaves inactive slots at 0). Options as ``fit_input_map_report``; ``min_samples`` defaults
+    to 2 × the number of active inputs.
     """
-    q, u = _check(q, u, dt, smoothing)
+    opts = _options(**options)
+    q, u = _check(q, u, dt, opts["smoothing"])
     if q.shape[1] != 6 or u.shape[1] != 6:
         raise ValueError(f"masked fit expects q (T+1, 6) and u (T, 6), got {q.shape}, {u.shape}")
     mask = jnp.asarray(mask).reshape(6).astype(bool)
-    opts = _options(smoothing, robust, huber_delta, max_cond, min_samples, rank_tol)
     return _report_masked(q, u, mask, dt, valid, **opts)
 
 

@@ -199,7 +199,7 @@ def test_singular_values_match_numpy_float64():
 
 
 def test_displacement_pivot_criterion_is_biased_by_random_walks():
-    """The issue's displacement criterion vs the default increment criterion (see docs)."""
+    """The direct displacement criterion vs the default increment criterion (see docs)."""
     errs = {"displacement": [], "increment": []}
     for seed in range(6):
         seq, n = planar(np.random.default_rng(70 + seed))
