@@ -199,7 +199,8 @@ def refine_pose_ray(
     """Ray-aware refinement of T (P -> Q): Gauss–Newton on Σ_i ρ(r_iᵀ S_i⁻¹ r_i) with
     r_i = q_i − (R p_i + t), S_i = C(q_i) + R C(p_i) Rᵀ and ρ Huber. Depth noise is far larger
     along the ray than across it; plain Kabsch weighs both alike and lets the far, noisy
-    points pull the pose (`scripts/bench_geometry.py` section "refine": 0.41° -> 0.07° median about the normal).
+    points pull the pose (scripts/bench_geometry.py, section "refine": 0.41° -> 0.07° median
+    about the plane normal).
     P, Q: (N, 3) float64 metres (inliers); returns (4, 4)."""
     if len(P) < 3:
         return T
