@@ -1,0 +1,230 @@
+"""Pose from 2D–3D correspondences: Gauss–Newton on the reprojection error, depth as a weak prior.
+
+A stereo camera's depth is the weakest part of a back-projected point: its error is correlated
+over a few pixels and largely static, so two frames' back-projections disagree by more than
+their pixels do. Here the reference 3D points ``p_i`` (e.g. I_0's depth averaged over still
+frames) are moved by the pose and projected into the current image, and the cost is
+
+    Σ_i w_i [ ρ(‖π(R p_i + t) − uv_i‖ / σ_px) + ((R p_i + t)_z − z_i)² / (σ_rel z_i)² ]
+
+with ρ the Cauchy kernel on the pixel term (redescending: a gross outlier that RANSAC let
+through loses its pull, where under Huber it keeps a bounded one) and the current depth z_i
+(where valid) as a weak prior that only keeps the pose from sliding along the rays of a
+near-planar point set. Levenberg–Marquardt with
+Marquardt's diagonal scaling, a fixed number of steps (static), updated on the left about the
+centroid of the moved points, Jacobians by forward-mode autodiff (6 columns). Planar PnP has two
+nearby minima near fronto-parallel views, so several starts (e.g. the previous frame's pose and
+the RANSAC-KU pose) are refined and the one of lowest cost is kept.
+(Reprojection-error pose refinement: Hartley & Zisserman, Multiple View Geometry, Sec. 7.2;
+robust kernels by IRLS: Zhang, "Parameter estimation techniques", IVC 15(1), 1997.)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from kpservo._struct import pytree_dataclass, static_field
+from kpservo.geometry import so3
+from kpservo.geometry.kabsch import usable
+from kpservo.geometry.pinhole import project_points
+from kpservo.geometry.se3 import Pose
+
+_HIGHEST = jax.lax.Precision.HIGHEST
+_MIN_Z_M = 1e-3  # a moved point nearer than this (or behind the camera) counts as unused
+
+
+@pytree_dataclass
+class ReprojectionNoise:
+    """Noise model of the fit (plain values; vmap over worlds if they differ).
+
+    Attributes:
+        sigma_px: () pixel noise of the keypoints, pixels.
+        depth_sigma_rel: () σ of the depth prior relative to z (e.g. 0.03 = 3 % of z): weak on
+            purpose, larger than the sensor's per-frame noise, so the pixels decide.
+        huber_px: () scale δ of the Cauchy kernel on the pixel residual, pixels (inf = plain
+            least squares): residuals well under δ count fully, far beyond it hardly at all.
+    """
+
+    sigma_px: jnp.ndarray
+    depth_sigma_rel: jnp.ndarray
+    huber_px: jnp.ndarray
+
+    @staticmethod
+    def default(sigma_px=0.5, depth_sigma_rel=0.03, huber_px=2.0) -> ReprojectionNoise:
+        return ReprojectionNoise(
+            jnp.float32(sigma_px), jnp.float32(depth_sigma_rel), jnp.float32(huber_px)
+        )
+
+
+@pytree_dataclass
+class ReprojectionResult:
+    """Attributes:
+    pose: the refined Pose (reference points -> current camera frame).
+    rms_px: () RMS pixel residual over the used points at the returned pose.
+    cost: () the final cost (whitened, robust).
+    num_used: () int32, points used (valid, in front of the camera at the start).
+    start: () int32, index of the start that won.
+    ok: () bool, at least ``min_points`` used and everything finite.
+    iterations: static number of LM steps per start.
+    """
+
+    pose: Pose
+    rms_px: jnp.ndarray
+    cost: jnp.ndarray
+    num_used: jnp.ndarray
+    start: jnp.ndarray
+    ok: jnp.ndarray
+    iterations: int = static_field(default=10)
+
+
+def _cauchy_weight(r_norm: jnp.ndarray, delta: jnp.ndarray) -> jnp.ndarray:
+    """IRLS weight of the Cauchy kernel ρ(r) = δ²/2 log(1 + r²/δ²): 1/(1 + r²/δ²)."""
+    return 1.0 / (1.0 + (r_norm / delta) ** 2)
+
+
+def refine_pose_reprojection(
+    P_ref: jnp.ndarray,
+    uv: jnp.ndarray,
+    z: jnp.ndarray,
+    valid: jnp.ndarray,
+    intr: jnp.ndarray,
+    starts: Pose,
+    noise: ReprojectionNoise,
+    *,
+    iterations: int = 10,
+    damping: float = 1e-3,
+    min_points: int = 4,
+) -> ReprojectionResult:
+    """Refine the pose that maps reference points into the current camera, from pixels.
+
+    Args:
+        P_ref: (N, 3) float, metres: reference 3D points (camera frame of the reference).
+        uv: (N, 2) float, pixels: their keypoints in the current image.
+        z: (N,) float, metres: current depth at ``uv`` (0 or NaN = no reading: no prior there).
+        valid: (N,) bool: correspondences to use (e.g. RANSAC inliers); invalid rows may hold
+            NaN.
+        intr: (4,) float ``[fx, fy, cx, cy]`` pixels (``Intrinsics.as_array()``).
+        starts: Pose with a leading axis (K, 3, 3) / (K, 3): the starting poses (K ≥ 1).
+        noise: ``ReprojectionNoise``.
+        iterations: static number of Levenberg–Marquardt steps per start.
+        damping: initial Levenberg term on the scaled normal matrix (÷3.3 after a step that
+            lowers the cost, ×10 after one that does not).
+        min_points: fewest used correspondences for ``ok`` (4: the minimum of planar PnP).
+
+    Returns:
+        ReprojectionResult; finite on every input (the first start where nothing is usable).
+    """
+    P_ref, uv, z = jnp.asarray(P_ref), jnp.asarray(uv), jnp.asarray(z)
+    n = P_ref.shape[0]
+    if P_ref.shape != (n, 3) or uv.shape != (n, 2) or z.shape != (n,):
+        raise ValueError(
+            f"P_ref must be (N, 3), uv (N, 2), z (N,); got {P_ref.shape}, {uv.shape}, {z.shape}"
+        )
+    valid = jnp.asarray(valid)
+    if valid.shape != (n,):
+        raise ValueError(f"valid must be ({n},), got {valid.shape}")
+    if (
+        starts.R.ndim != 3
+        or starts.R.shape[1:] != (3, 3)
+        or starts.t.shape != (starts.R.shape[0], 3)
+    ):
+        raise ValueError(f"starts must be a Pose of (K, 3, 3) / (K, 3), got {starts.R.shape}")
+    dtype = jnp.result_type(P_ref.dtype, uv.dtype, jnp.float32)
+    intr = jnp.asarray(intr, dtype)
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+
+    uv3 = jnp.concatenate([uv, jnp.ones((n, 1), uv.dtype)], axis=1)  # for the finiteness check
+    use = usable(valid.astype(dtype), P_ref, uv3)
+    P = jnp.where(use[:, None], P_ref.astype(dtype), jnp.array([0.0, 0.0, 1.0], dtype))
+    uv = jnp.where(use[:, None], uv.astype(dtype), jnp.array([cx, cy], dtype))
+    has_z = use & jnp.isfinite(z) & (z > 0)
+    z = jnp.where(has_z, z.astype(dtype), 1.0)
+    inv_sz = jnp.where(has_z, 1.0 / (noise.depth_sigma_rel * z), 0.0)
+    inv_px = 1.0 / noise.sigma_px
+    delta_h = noise.huber_px * inv_px
+
+    def moved(R, t):
+        return jnp.matmul(P, R.T, precision=_HIGHEST) + t
+
+    def residuals(R, t, w_use):
+        """(N, 3): whitened [pixel u, pixel v, depth]; zero where unused or not in front."""
+        X = moved(R, t)
+        front = X[:, 2] > _MIN_Z_M
+        zs = jnp.where(front, X[:, 2], 1.0)
+        r_px = (project_points(X, fx, fy, cx, cy, z=zs) - uv) * inv_px
+        r_z = (X[:, 2] - z) * inv_sz
+        w = w_use * front
+        return jnp.concatenate([r_px, r_z[:, None]], axis=1) * w[:, None]
+
+    def robust_weights(R, t):
+        r = residuals(R, t, use.astype(dtype))
+        return jnp.sqrt(_cauchy_weight(jnp.linalg.norm(r[:, :2], axis=1), delta_h)) * use
+
+    def cost_of(R, t):
+        r = residuals(R, t, use.astype(dtype))
+        rn = jnp.linalg.norm(r[:, :2], axis=1)
+        rho = 0.5 * delta_h**2 * jnp.log1p((rn / delta_h) ** 2)
+        return jnp.sum(rho + 0.5 * r[:, 2] ** 2)
+
+    def refine_one(R0, t0):
+        def perturbed(R, t, c, d):
+            dR = so3.exp(d[:3])
+            return jnp.matmul(dR, R, precision=_HIGHEST), jnp.matmul(
+                dR, t - c, precision=_HIGHEST
+            ) + c + d[3:]
+
+        def step(_, carry):
+            R, t, lam, cost = carry
+            w_rob = robust_weights(R, t)
+            c = jnp.sum(moved(R, t) * use[:, None], 0) / jnp.maximum(jnp.sum(use), 1)
+
+            def r_of(d):
+                return residuals(*perturbed(R, t, c, d), w_rob).reshape(-1)
+
+            zero = jnp.zeros(6, dtype)
+            r, J = r_of(zero), jax.jacfwd(r_of)(zero)
+            A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
+            g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
+            diag = jnp.diagonal(A)
+            s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
+            A_s = A * s[:, None] * s[None, :]
+            d = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
+            d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
+            R_new, t_new = perturbed(R, t, c, d)
+            cost_new = cost_of(R_new, t_new)
+            better = jnp.isfinite(cost_new) & (cost_new < cost)
+            R = jnp.where(better, R_new, R)
+            t = jnp.where(better, t_new, t)
+            lam = jnp.where(better, lam * 0.3, lam * 10.0)
+            return R, t, lam, jnp.where(better, cost_new, cost)
+
+        R0, t0 = R0.astype(dtype), t0.astype(dtype)
+        carry = (R0, t0, jnp.asarray(damping, dtype), cost_of(R0, t0))
+        R, t, _, cost = jax.lax.fori_loop(0, int(iterations), step, carry)
+        return R, t, cost
+
+    Rs, ts, costs = jax.vmap(refine_one)(starts.R, starts.t)
+    costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+    k = jnp.argmin(costs)
+    R, t, cost = Rs[k], ts[k], costs[k]
+    finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t)) & jnp.isfinite(cost)
+    R = jnp.where(finite, R, starts.R[0].astype(dtype))
+    t = jnp.where(finite, t, starts.t[0].astype(dtype))
+    X = moved(R, t)
+    front = use & (X[:, 2] > _MIN_Z_M)
+    r_px = (project_points(X, fx, fy, cx, cy, z=jnp.where(front, X[:, 2], 1.0)) - uv) * front[
+        :, None
+    ]
+    num_used = jnp.sum(front).astype(jnp.int32)
+    rms = jnp.sqrt(jnp.sum(r_px * r_px) / jnp.maximum(num_used, 1))
+    ok = finite & (num_used >= min_points)
+    return ReprojectionResult(
+        Pose(R, t),
+        jnp.where(ok, rms, jnp.inf).astype(dtype),
+        jnp.where(finite, cost, jnp.inf).astype(dtype),
+        num_used,
+        k.astype(jnp.int32),
+        ok,
+        iterations=int(iterations),
+    )
