@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from kpservo.identify import discover_config_space  # noqa: E402
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig  # noqa: E402
 from kpservo.pipeline.identification import grid_seeds  # noqa: E402
-from kpservo.pipeline.rvr import AxisServoConfig, _ScalarPD, _to_config  # noqa: E402
+from kpservo.pipeline.rvr.axis import AxisServoConfig, _ScalarPD, _to_config  # noqa: E402
 from kpservo.sim.rvr import RVRTwin, RVRTwinConfig  # noqa: E402
 from kpservo.vision.camera import frame_points  # noqa: E402
 from kpservo.vision.trackers import make_tracker  # noqa: E402

@@ -307,7 +307,7 @@ class Devices:
 
 
 def safe_actuator(a, dev: Devices, estop):
-    from kpservo.pipeline.rvr import SafeActuator
+    from kpservo.hardware.safety import SafeActuator
 
     c = _conf("limits")
     twin = dev.twin
@@ -370,7 +370,7 @@ def _start_twin(dev: Devices, a, default: list[float]) -> None:
 def do_record(a, dev: Devices, run: Path, kind: str, estop) -> dict:
     import numpy as np
 
-    from kpservo.pipeline.rvr import ExcitationConfig, record_sequence
+    from kpservo.pipeline.rvr import ExcitationConfig, record_sequence_folder
 
     exc = ExcitationConfig(kind=kind, steps=a.steps, linear_m_s=a.speed, turns=a.turns,
                            dt_s=dev.dt, reverse=a.reverse)  # fmt: skip
@@ -386,7 +386,7 @@ def do_record(a, dev: Devices, run: Path, kind: str, estop) -> dict:
             "command": u[0].tolist(), "steps": exc.num_steps,
             "sim_start_pose_2d": _sim_pose(dev, a)}  # fmt: skip
     after = (lambda k: {"pose_2d": twin.pose_2d.tolist()}) if twin is not None else None
-    frames = record_sequence(dev.camera, act, u, dev.dt, run / "recording", meta=meta,
+    frames = record_sequence_folder(dev.camera, act, u, dev.dt, run / "recording", meta=meta,
                              after_frame=after, fsync=not a.fast_recording)  # fmt: skip
     out = {"kind": kind, "frames": len(frames), "commands": u.tolist()[:1], "dt_s": dev.dt,
            "recording": str(run / "recording")}  # fmt: skip
@@ -516,15 +516,15 @@ def do_servo(a, dev: Devices, run: Path, estop) -> dict:
         "converged": res.converged,
         "steps": res.steps,
         "unit": "m" if dof == "translation" else "deg",
-        "start": unit(res.s_start),
-        "goal": unit(res.s_goal),
+        "start": unit(res.start),
+        "goal": unit(res.goal),
         "final_estimate": unit(float(res.log["s"][-1])) if len(res.log["s"]) else None,
         "median_step_compute_s": float(np.median(res.log["step_s"])) if len(res.log["s"]) else None,
         "recording": str(run / "recording"),
     }
     if truth is not None:
         s_true = truth()["s"]
-        err = s_true - res.s_goal
+        err = s_true - res.goal
         if dof == "rotation":
             from kpservo.pipeline.rvr import wrap_angle
 
@@ -546,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
     from kpservo.hardware.oakd import OakDError
     from kpservo.hardware.replay import RecordingError
     from kpservo.hardware.rvr import RVRError
-    from kpservo.pipeline.rvr import EStop, SafetyStop
+    from kpservo.hardware.safety import EStop, SafetyStop
 
     warnings.simplefilter("default", RuntimeWarning)
     run = run_folder(a)

@@ -99,7 +99,7 @@ def _pad(x: np.ndarray, size: int, fill: float = 0.0) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _estimate(key, P0, P, valid, uv0, uv, intr, cfg: PoseEstimatorConfig):
+def _estimate(key, P0, P, valid, intr, cfg: PoseEstimatorConfig):
     res = ransac_kabsch(
         key,
         P0,
@@ -172,8 +172,7 @@ class PoseEstimator:
         P0p = _pad(np.where(valid[:, None], P0, 0.0), size)
         Pp = _pad(np.where(valid[:, None], P, 0.0), size)
         vp = _pad(valid, size, False)
-        zeros = jnp.zeros((size, 2), jnp.float32)
-        pose, inl, nin, rms, ok = _estimate(key, P0p, Pp, vp, zeros, zeros, self.intr, self.cfg)
+        pose, inl, nin, rms, ok = _estimate(key, P0p, Pp, vp, self.intr, self.cfg)
         R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
         return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
 
@@ -189,7 +188,3 @@ class PoseEstimator:
         if P.ndim != 3 or valid.shape != P.shape[:2]:
             raise ValueError(f"P must be (T, N, 3) with valid (T, N), got {P.shape}, {valid.shape}")
         return [self(P0, P[k], valid[k]) for k in range(P.shape[0])]
-
-
-def pose_of(est: PoseEstimate) -> Pose:
-    return Pose(jnp.asarray(est.R, jnp.float32), jnp.asarray(est.t, jnp.float32))

@@ -121,14 +121,6 @@ def random_faults(
     return out
 
 
-def body_box_from_mask(mask: np.ndarray) -> tuple[int, int, int, int]:
-    """(x0, y0, x1, y1) bounding box of a boolean mask (x1, y1 exclusive)."""
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
-        raise ValueError("empty body mask")
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
-
-
 def body_box_from_world(world: Any, points_body: np.ndarray) -> Callable[[RGBDFrame], tuple]:
     """A ``body_box`` for the sim worlds: the box of ``points_body`` (B frame) projected at the
     body's true pose now (``world.project_points``; ground truth places the fault only)."""

@@ -13,7 +13,6 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -499,10 +498,3 @@ def run_identification(
     ident = identify_from_frames(frames, commands, dt, cfg)
     ident.timings["record_s"] = record_s
     return ident, frames
-
-
-def configs_from_poses(space: ConfigSpace, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(T, 3, 3), (T, 3) -> (T, 6) configurations (vmapped ``to_config``)."""
-    return np.asarray(
-        jax.vmap(space.to_config)(jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32))
-    )

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kpservo.pipeline.servo import ServoResult
+from kpservo.pipeline.loop import ServoResult
 from kpservo.pipeline.tshape_run import TShapeRun
 from kpservo.viz.figures import servo_error_plot, singular_value_plot
 
@@ -72,7 +72,7 @@ def write_run(run: TShapeRun, out_dir: str | Path) -> dict:
         for k in range(run.servo.steps if log["q"].ndim == 2 else 0):
             if k >= log["q"].shape[0]:
                 break
-            row = [k + 1, *log["q"][k], *run.servo.q_goal, *log["u"][k]]
+            row = [k + 1, *log["q"][k], *run.servo.goal, *log["u"][k]]
             row += [log["error_t_m"][k], log["error_r_deg"][k]]
             row += [log["true_error_t_m"][k], log["true_error_r_deg"][k]]
             row += [int(log["num_inliers"][k]), int(log["pose_ok"][k]), int(log["reacquired"][k])]
@@ -86,13 +86,13 @@ def write_run(run: TShapeRun, out_dir: str | Path) -> dict:
     if log["q"].ndim == 2 and len(log["q"]):
         runs["keypoints (RANSAC-KU)"] = (
             np.asarray(space.trim(log["q"])),
-            np.asarray(space.trim(run.servo.q_goal)),
+            np.asarray(space.trim(run.servo.goal)),
         )
     if run.gt_servo is not None and run.gt_servo.log["q"].ndim == 2:
         g = run.gt_servo
         runs["ground-truth poses"] = (
             np.asarray(space.trim(g.log["q"])),
-            np.asarray(space.trim(g.q_goal)),
+            np.asarray(space.trim(g.goal)),
         )
     if runs:
         servo_error_plot(out_dir / "fig5_servo_error.png", runs, labels)

@@ -1,7 +1,8 @@
 """Deployment stage (paper Section II-B): goal and start by re-identification, then a PD loop
 in the identified configuration space while tracking keypoints.
 
-Each step: control → apply → capture → track S' → RANSAC-KU against P_0 → q → convergence.
+Each step: control → apply → capture → track S' → RANSAC-KU against P_0 → q → convergence,
+run by the one servo loop (``pipeline.loop``) with the configuration-space PD as its policy.
 When a step cannot be trusted (no frame in time, a stale frame, RANSAC ``ok=False``, a pose far
 from the prediction) the loop commands zero and re-acquires S' by matching against I_0 instead
 of driving blind; if the pose stays untrusted it stops the actuator and reports why (see
@@ -12,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
-import warnings
 from collections.abc import Callable
 
 import jax
@@ -23,6 +22,7 @@ import numpy as np
 from kpservo.control.pd import make_pd_controller, pd_init, pd_restart, pd_step
 from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig, Identification
+from kpservo.pipeline.loop import InnovationGate, ServoLoop, ServoResult
 from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.vision.camera import RGBDFrame, frame_points
 from kpservo.vision.matchers import make_matcher
@@ -86,7 +86,7 @@ class ServoConfig:
         dense_acquisition: re-find the identification's dense keypoints when matching goal,
             start and re-acquisition frames (see ``Servo.acquire``); False = sparse matches only.
         dense_min_inliers: fewest RANSAC inliers for a dense acquisition to be used.
-        max_reacquire: consecutive untrustworthy steps (no frame, stale frame, lost pose,
+        max_lost: consecutive untrustworthy steps (no frame, stale frame, lost pose,
             failed re-acquisition) the loop rides out with the robot stopped before it gives
             up (default 50: five seconds at 10 Hz).
         max_frame_age_s: a frame older than this on the source clock (``run(clock=...)``) is
@@ -106,7 +106,7 @@ class ServoConfig:
     q_filter_alpha: float = 0.0
     dense_acquisition: bool = True
     dense_min_inliers: int = 30
-    max_reacquire: int = 50
+    max_lost: int = 50
     max_frame_age_s: float | None = None
     max_innovation_t_m: float | None = 0.02
     max_innovation_r_deg: float | None = 5.0
@@ -115,8 +115,8 @@ class ServoConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.q_filter_alpha < 1:
             raise ValueError(f"q_filter_alpha must lie in [0, 1), got {self.q_filter_alpha}")
-        if self.max_reacquire < 0:
-            raise ValueError("max_reacquire must be >= 0")
+        if self.max_lost < 0:
+            raise ValueError("max_lost must be >= 0")
         for name in ("max_frame_age_s", "max_innovation_t_m", "max_innovation_r_deg"):
             v = getattr(self, name)
             if v is not None and not v > 0:
@@ -145,33 +145,6 @@ class Acquisition:
     q: np.ndarray
     num_matches: int
     dense: bool = False
-
-
-@dataclasses.dataclass
-class ServoResult:
-    """Outcome and per-step log of one servo run.
-
-    Attributes:
-        status: "converged", "max_steps", "lost: <reason>" (the pose stayed untrustworthy
-            longer than ``max_reacquire`` steps) or "aborted: <reason>" (the actuator or the
-            source failed; the robot was stopped).
-        converged: bool. steps: control steps taken.
-        q_goal: (6,) goal configuration. q_start: (6,).
-        log: per-step arrays: q (K, 6), u (K, m), error_t_m (K,), error_r_deg (K,),
-            num_inliers (K,), pose_ok (K,), reacquired (K,), held (K,) (True where the step
-            commanded zero because the pose was not trusted), step_s (K,) compute time per
-            step, and, where a truth callback was given, true_error_t_m / true_error_r_deg (K,).
-        events: (step, what happened) for every step that was not a plain tracked step:
-            "no frame", "stale frame", "pose not ok", "innovation ...", "re-acquired", ...
-    """
-
-    status: str
-    converged: bool
-    steps: int
-    q_goal: np.ndarray
-    q_start: np.ndarray
-    log: dict[str, np.ndarray]
-    events: list[tuple[int, str]] = dataclasses.field(default_factory=list)
 
 
 class ConfigController:
@@ -332,243 +305,194 @@ class Servo:
         clock: Callable[[], float] | None = None,
         tracker_hook: Callable[[Tracker], Tracker] | None = None,
     ) -> ServoResult:
-        """Servo from wherever the body is now to ``q_goal``.
+        """Servo from wherever the body is now to ``q_goal`` (the one loop, ``ServoLoop``).
 
         Every step is control → apply → capture → track → RANSAC-KU → checks. A step whose
         pose cannot be trusted (no frame in time, a stale or repeated frame, RANSAC
         ``ok=False``, a pose too far from the prediction) commands zero; on the next fresh
         frame the loop tries its tracks, then re-acquires by matching against I_0, and resumes
-        where either gives a trusted pose. After ``max_reacquire`` untrusted steps in a row it
+        where either gives a trusted pose. After ``max_lost`` untrusted steps in a row it
         gives up ("lost: ..."). If the actuator or the source raises, the robot is stopped and
         the run ends "aborted: ..." with its log; Ctrl-C stops the robot and propagates.
+        Convergence is checked after the step that followed a done command (see
+        ``pipeline.loop``, "done order").
 
         Args:
             truth: optional callback -> (true translation error m, rotation error deg) now;
-                logged only, never used for control.
-            on_step: called after every step with (k, frame or None, record) for logging.
+                logged only (``true_error_t_m``, ``true_error_r_deg``), never used for control.
+            on_step: called after every trusted step with (k, frame, row) for logging.
             clock: () -> now on the source's clock, for the frame-age check (the sim's
                 ``world.time``; ``time.monotonic`` for a live camera). None: only repeated
                 timestamps are caught.
             tracker_hook: wraps every tracker the loop makes (fault injection, logging).
+
+        Returns:
+            ``ServoResult``: start/goal/final are q (6,); ``log`` adds q (K, 6),
+            error_t_m (K,), error_r_deg (K,) (estimated), num_inliers (K,), pose_ok (K,),
+            reacquired (K,).
         """
         cfg = self.cfg
-        ctl = ConfigController(self.ident, cfg.controller)
-        dt = self.ident.dt
-        max_age = dt if cfg.max_frame_age_s is None else cfg.max_frame_age_s
-
-        def new_tracker():
-            t = make_tracker(cfg.tracker)
-            return tracker_hook(t) if tracker_hook is not None else t
-
-        log: dict[str, list] = {k: [] for k in (
-            "q", "u", "error_t_m", "error_r_deg", "num_inliers", "pose_ok", "reacquired",
-            "held", "step_s", "true_error_t_m", "true_error_r_deg",
-        )}  # fmt: skip
-        events: list[tuple[int, str]] = []
         q_goal = np.asarray(q_goal, np.float64)
         if q_goal.shape != (6,) or not np.all(np.isfinite(q_goal)):
             raise ValueError(f"q_goal must be a finite (6,) configuration, got {q_goal!r}")
+        policy = _ConfigPolicy(self, q_goal, tracker_hook)
+        gate = InnovationGate(cfg.max_innovation_t_m, cfg.max_innovation_r_deg)
+        loop = ServoLoop(
+            source, actuator, self.ident.dt, max_lost=cfg.max_lost, clock=clock, gate=gate,
+            max_frame_age_s=cfg.max_frame_age_s, truth=_truth_dict(truth), on_step=on_step,
+            progress=progress, log_keys=_LOG_KEYS,
+        )  # fmt: skip
+        steps = cfg.controller.max_steps
+        status, k = loop.serve(policy.start, lambda: loop.run(policy, steps))
+        return loop.result(status, k, policy.q_start, q_goal, policy.q)
 
-        def result(status, converged, k, q_start):
-            arrays = {key: np.asarray(v, np.float64) for key, v in log.items()}
-            return ServoResult(status, converged, k, q_goal, q_start, arrays, events)
-
-        try:
-            frame = first_frame(source, cfg.max_reacquire + 1)
-        except Exception as e:
-            safe_stop(actuator)
-            why = f"aborted: source failed: {describe_error(e)}"
-            return result(why, False, 0, np.full(6, np.nan))
-        acq = self.acquire(frame)
-        if acq is None:
-            safe_stop(actuator)
-            return result("lost: start image could not be matched to I_0", False, 0,
-                          np.full(6, np.nan))  # fmt: skip
-        tracker = new_tracker()
-        self._start_tracker(tracker, frame, acq)
-        P0 = acq.P0
-        q = acq.q.copy()
-        q_start = q.copy()
-        q_expect = q.copy()  # where the commands since the last trusted pose should have put q
-        prev_ts = frame.timestamp
-        failures = 0
-        trusted = True  # q is the pose of the body now; False: the robot is held at zero
-        status = "max_steps"
-        converged = False
-        info = None
-        k = 0
-        try:
-            for k in range(1, cfg.controller.max_steps + 1):
-                t_step = time.perf_counter()
-                if trusted:
-                    u, info = ctl(q, q_goal)
-                else:
-                    u = np.zeros(ctl.num_inputs)
-                t_cap = time.perf_counter()
-                frame, why, abort = apply_and_capture(
-                    actuator, u, dt, source, prev_ts, clock, max_age
-                )
-                if abort:
-                    status = abort
-                    events.append((k, status))
-                    break
-                q_expect = q_expect + ctl.predicted_step(u, dt)
-                t_cap = time.perf_counter() - t_cap
-                est, q_new, reacquired = None, None, False
-                if why is None:
-                    prev_ts = frame.timestamp
-                    uv, vis = tracker.step(frame.rgb)
-                    P, valid = frame_points(frame, uv, **self._ref_depth_kw)
-                    est = self.estimator(P0, P, valid & vis)
-                    if not est.ok:
-                        why = "pose not ok"
-                    else:
-                        q_new = self.config_of(est)
-                        why = self._innovation(q_new, q_expect)
-                    if why is not None:  # tracks gone bad: re-identify against I_0
-                        acq = self.acquire(frame)
-                        if acq is not None:
-                            tracker = new_tracker()
-                            self._start_tracker(tracker, frame, acq)
-                            P0, est, q_new, reacquired = acq.P0, acq.estimate, acq.q, True
-                            events.append((k, f"{why}: re-acquired"))
-                            why = None
-                if why is not None:
-                    safe_stop(actuator)
-                    events.append((k, why))
-                    failures += 1
-                    self._record(log, q, u, info, est, False, not trusted, t_step, t_cap, truth)
-                    trusted = False
-                    if failures > cfg.max_reacquire:
-                        status = (f"lost: pose untrustworthy for {failures} steps "
-                                  f"(last: {why})")  # fmt: skip
-                        break
-                    continue
-                if not trusted:
-                    events.append((k, f"resumed after {failures} held steps"))
-                    ctl.restart()
-                failures = 0
-                a = cfg.q_filter_alpha
-                q = a * q + (1 - a) * q_new if (a > 0 and trusted) else q_new
-                q_expect = q.copy()
-                was_trusted, trusted = trusted, True
-                self._record(log, q, u, info, est, reacquired, not was_trusted, t_step, t_cap,
-                             truth)  # fmt: skip
-                if on_step:
-                    on_step(k, frame, {key: v[-1] for key, v in log.items() if v})
-                if progress:
-                    progress(k, cfg.controller.max_steps)
-                if was_trusted and bool(info.done):
-                    status, converged = "converged", True
-                    break
-        finally:
-            safe_stop(actuator)
-        return result(status, converged, k, q_start)
-
-    def _innovation(self, q_new: np.ndarray, q_pred: np.ndarray) -> str | None:
-        """None if the tracked q agrees with the prediction, else why not."""
-        cfg = self.cfg
-        d = q_new - q_pred
-        dt_m, dr = float(np.linalg.norm(d[:3])), float(np.degrees(np.linalg.norm(d[3:])))
-        if not np.all(np.isfinite(q_new)):
-            return "non-finite pose"
-        if cfg.max_innovation_t_m is not None and dt_m > cfg.max_innovation_t_m:
-            return f"innovation {dt_m * 1e3:.0f} mm"
-        if cfg.max_innovation_r_deg is not None and dr > cfg.max_innovation_r_deg:
-            return f"innovation {dr:.1f} deg"
-        return None
-
-    def _start_tracker(self, tracker, frame: RGBDFrame, acq: Acquisition) -> None:
-        """Anchor the tracker to I_0 where it can (no drift over the run), else to ``frame``."""
+    def _start_tracker(self, frame: RGBDFrame, acq: Acquisition, hook) -> Tracker:
+        """A new tracker on S', anchored to I_0 where it can (no drift), else to ``frame``."""
+        tracker = make_tracker(self.cfg.tracker)
+        tracker = hook(tracker) if hook is not None else tracker
         if hasattr(tracker, "reset_anchored"):
             visible = np.ones(acq.uv.shape[0], bool)
             tracker.reset_anchored(self.ident.reference.rgb, acq.ref_uv, frame.rgb, acq.uv, visible)
         else:
             tracker.reset(frame.rgb, acq.uv)
-
-    @staticmethod
-    def _record(log, q, u, info, est, reacquired, held, t_step, t_cap, truth) -> None:
-        log["q"].append(np.asarray(q, np.float64))
-        log["u"].append(np.asarray(u, np.float64))
-        log["error_t_m"].append(float(info.error_t) if info is not None else np.nan)
-        log["error_r_deg"].append(float(np.degrees(info.error_r)) if info is not None else np.nan)
-        log["num_inliers"].append(est.num_inliers if est is not None else 0)
-        log["pose_ok"].append(bool(est.ok) if est is not None else False)
-        log["reacquired"].append(reacquired)
-        log["held"].append(held)
-        # compute time of the step, without the actuator/capture (rendering in the sim)
-        log["step_s"].append(time.perf_counter() - t_step - t_cap)
-        if truth is not None:
-            et, er = truth()
-            log["true_error_t_m"].append(et)
-            log["true_error_r_deg"].append(er)
+        return tracker
 
 
-def describe_error(e: BaseException) -> str:
-    return f"{type(e).__name__}: {e}"
+_LOG_KEYS = ("q", "error_t_m", "error_r_deg", "num_inliers", "pose_ok", "reacquired",
+             "true_error_t_m", "true_error_r_deg")  # fmt: skip
 
 
-def apply_and_capture(
-    actuator: Actuator,
-    u: np.ndarray,
-    dt: float,
-    source: RGBDSource,
-    prev_ts: float,
-    clock: Callable[[], float] | None,
-    max_age_s: float,
-) -> tuple[RGBDFrame | None, str | None, str | None]:
-    """One step's I/O for the servo loops -> (frame, why it is untrusted, abort status).
-
-    ``apply(u, dt)`` then ``capture()``. A ``TimeoutError`` from the source (``SourceTimeout``)
-    is a missed frame: (None, "no frame ...", None). A frame that is stale (see
-    ``stale_reason``) comes back with the reason. Any other exception of either device ends the
-    run: (None, None, "aborted: ... failed: ..."); ``KeyboardInterrupt`` propagates.
-    """
-    try:
-        actuator.apply(u, dt)
-    except Exception as e:
-        return None, None, f"aborted: actuator failed: {describe_error(e)}"
-    try:
-        frame = source.capture()
-    except TimeoutError as e:
-        return None, f"no frame ({e})", None
-    except Exception as e:
-        return None, None, f"aborted: source failed: {describe_error(e)}"
-    return frame, stale_reason(frame, prev_ts, clock, max_age_s), None
+def _truth_dict(truth: Callable[[], tuple[float, float]] | None) -> Callable[[], dict] | None:
+    """(m, deg) truth -> the loop's dict form, logged as true_error_t_m / true_error_r_deg."""
+    if truth is None:
+        return None
+    return lambda: dict(zip(("error_t_m", "error_r_deg"), truth(), strict=True))
 
 
-def first_frame(source: RGBDSource, attempts: int) -> RGBDFrame:
-    """The start frame of a run: a missed frame (``TimeoutError``) is tried again, up to
-    ``attempts`` captures in all; the last timeout, or any other error, propagates."""
-    for i in range(max(1, attempts)):
-        try:
-            return source.capture()
-        except TimeoutError:
-            if i + 1 >= attempts:
-                raise
-    raise AssertionError("unreachable")
+class _ConfigPolicy:
+    """The T-shape's policy: the configuration-space PD on tracked S' against P_0."""
+
+    done_first = False
+
+    def __init__(self, servo: Servo, q_goal: np.ndarray, tracker_hook) -> None:
+        self.servo, self.q_goal, self.hook = servo, q_goal, tracker_hook
+        self.ctl = ConfigController(servo.ident, servo.cfg.controller)
+        self.num_inputs = self.ctl.num_inputs
+        self.q = self.q_start = np.full(6, np.nan)
+        self.info = self.est = self.q_new = None
+        self.reacquired = self.fresh = False
+
+    def start(self, frame: RGBDFrame) -> bool:
+        acq = self.servo.acquire(frame)
+        if acq is None:
+            return False
+        self._adopt(frame, acq)
+        self.q = acq.q.copy()
+        self.q_start = self.q.copy()
+        self.q_expect = self.q.copy()  # where the commands since the last trusted q put it
+        return True
+
+    def _adopt(self, frame: RGBDFrame, acq: Acquisition) -> None:
+        self.tracker = self.servo._start_tracker(frame, acq, self.hook)
+        self.P0 = acq.P0
+
+    def command(self):
+        u, self.info = self.ctl(self.q, self.q_goal)
+        return u, bool(self.info.done)
+
+    def predict(self, u: np.ndarray, dt: float) -> None:
+        self.q_expect = self.q_expect + self.ctl.predicted_step(u, dt)
+
+    def track(self, frame: RGBDFrame):
+        self.reacquired, self.q_new = False, None
+        uv, vis = self.tracker.step(frame.rgb)
+        P, valid = frame_points(frame, uv, **self.servo._ref_depth_kw)
+        self.est = self.servo.estimator(self.P0, P, valid & vis)
+        if not self.est.ok:
+            return "pose not ok", None
+        self.q_new = self.servo.config_of(self.est)
+        return None, None
+
+    def innovation(self) -> np.ndarray:
+        return self.q_new - self.q_expect
+
+    def reacquire(self, frame: RGBDFrame) -> bool:
+        acq = self.servo.acquire(frame)
+        if acq is None:
+            return False
+        self._adopt(frame, acq)
+        self.est, self.q_new, self.reacquired = acq.estimate, acq.q, True
+        return True
+
+    def accept(self) -> None:
+        a = self.servo.cfg.q_filter_alpha
+        self.q = a * self.q + (1 - a) * self.q_new if (a > 0 and not self.fresh) else self.q_new
+        self.q_expect = self.q.copy()
+        self.fresh = False
+
+    def restart(self) -> None:
+        self.ctl.restart()
+        self.fresh = True  # the first pose after held steps is taken as it is, unfiltered
+
+    def row(self, tracked: bool) -> dict:
+        est = self.est if tracked else None
+        return dict(
+            _config_row(self.q, self.info),
+            num_inliers=est.num_inliers if est is not None else 0,
+            pose_ok=bool(est.ok) if est is not None else False,
+            reacquired=tracked and self.reacquired,
+        )
 
 
-def stale_reason(
-    frame: RGBDFrame, prev_ts: float, clock: Callable[[], float] | None, max_age_s: float
-) -> str | None:
-    """Why ``frame`` cannot be trusted as the body's pose now (its timestamp did not advance
-    past ``prev_ts``, or on ``clock`` it is older than ``max_age_s``), or None."""
-    if not frame.timestamp > prev_ts:
-        return f"stale frame (timestamp {frame.timestamp:.3f} s did not advance)"
-    if clock is not None:
-        age = float(clock()) - frame.timestamp
-        if age > max_age_s + 1e-9:
-            return f"stale frame ({age * 1e3:.0f} ms old)"
-    return None
+def _config_row(q: np.ndarray, info) -> dict:
+    return {
+        "q": np.asarray(q, np.float64),
+        "error_t_m": float(info.error_t) if info is not None else np.nan,
+        "error_r_deg": float(np.degrees(info.error_r)) if info is not None else np.nan,
+    }
 
 
-def safe_stop(actuator: Actuator) -> None:
-    """Stop the actuator; a failing stop is reported, never allowed to mask the run's end."""
-    try:
-        actuator.stop()
-    except Exception as e:  # noqa: BLE001 - the robot's own watchdog is the last line
-        warnings.warn(f"actuator.stop() failed: {describe_error(e)}", RuntimeWarning, stacklevel=2)
+class _TruthPolicy:
+    """The ground-truth baseline's policy: the same PD, measuring q from the true pose."""
+
+    done_first = False
+
+    def __init__(self, ctl: ConfigController, q_goal, true_config: Callable[[], np.ndarray]):
+        self.ctl, self.q_goal, self.true_config = ctl, q_goal, true_config
+        self.num_inputs = ctl.num_inputs
+        self.q = self.q_start = self.q_new = None
+        self.info = None
+
+    def start(self, frame=None) -> bool:
+        self.q = self.true_config()
+        self.q_start = self.q.copy()
+        return True
+
+    def command(self):
+        u, self.info = self.ctl(self.q, self.q_goal)
+        return u, bool(self.info.done)
+
+    def predict(self, u, dt) -> None:
+        pass
+
+    def track(self, frame):
+        self.q_new = self.true_config()
+        return None, None
+
+    def innovation(self) -> np.ndarray:
+        return np.zeros(6)
+
+    def reacquire(self, frame) -> bool:
+        return False
+
+    def accept(self) -> None:
+        self.q = self.q_new
+
+    def restart(self) -> None:
+        self.ctl.restart()
+
+    def row(self, tracked: bool) -> dict:
+        return _config_row(self.q, self.info)
 
 
 def run_gt_servo(
@@ -582,31 +506,13 @@ def run_gt_servo(
 ) -> ServoResult:
     """The same controller fed true configurations (paper Fig. 5's ground-truth baseline).
 
-    ``true_config()`` returns q (6,) of the true pose through the identified map f.
+    ``true_config()`` returns q (6,) of the true pose through the identified map f. The one
+    loop runs it without a camera (its measurement reads the truth, so no step is untrusted);
+    the log holds q, u, error_t_m, error_r_deg and the truth.
     """
-    ctl = ConfigController(ident, cfg)
-    log: dict[str, list] = {k: [] for k in ("q", "u", "error_t_m", "error_r_deg",
-                                            "true_error_t_m", "true_error_r_deg")}  # fmt: skip
-    q = true_config()
-    q_start = q.copy()
-    status, converged, k = "max_steps", False, 0
-    try:
-        for k in range(1, cfg.max_steps + 1):  # noqa: B007 (k is the step count returned)
-            u, info = ctl(q, q_goal)
-            actuator.apply(u, ident.dt)
-            q = true_config()
-            log["q"].append(q)
-            log["u"].append(u)
-            log["error_t_m"].append(float(info.error_t))
-            log["error_r_deg"].append(float(np.degrees(info.error_r)))
-            if truth is not None:
-                et, er = truth()
-                log["true_error_t_m"].append(et)
-                log["true_error_r_deg"].append(er)
-            if bool(info.done):
-                status, converged = "converged", True
-                break
-    finally:
-        actuator.stop()
-    return ServoResult(status, converged, k, np.asarray(q_goal), q_start,
-                       {key: np.asarray(v, np.float64) for key, v in log.items()})  # fmt: skip
+    policy = _TruthPolicy(ConfigController(ident, cfg), q_goal, true_config)
+    loop = ServoLoop(None, actuator, ident.dt, max_lost=0, truth=_truth_dict(truth),
+                     log_keys=("q", "error_t_m", "error_r_deg", "true_error_t_m",
+                               "true_error_r_deg"))  # fmt: skip
+    status, k = loop.serve(policy.start, lambda: loop.run(policy, cfg.max_steps))
+    return loop.result(status, k, policy.q_start, np.asarray(q_goal), policy.q)

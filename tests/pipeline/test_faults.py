@@ -24,8 +24,8 @@ from kpservo.pipeline.faults import (
     InjectedActuatorError,
     random_faults,
 )
+from kpservo.pipeline.loop import stale_reason
 from kpservo.pipeline.protocols import SourceTimeout
-from kpservo.pipeline.servo import stale_reason
 from kpservo.vision.camera import Intrinsics, RGBDFrame
 
 K = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
@@ -321,7 +321,7 @@ def test_tshape_gives_up_stopped_when_the_pose_never_returns(tshape_identificati
         mon = CommandMonitor(inj.actuator(world), scene.limits)
         from kpservo.pipeline.servo import Servo, ServoConfig
 
-        servo = Servo(ident, dataclasses.replace(ServoConfig(), max_reacquire=4))
+        servo = Servo(ident, dataclasses.replace(ServoConfig(), max_lost=4))
         q_goal = np.zeros(6)
         res = servo.run(inj.source(world), mon, q_goal, clock=inj.now)
     assert res.status.startswith("lost: pose untrustworthy for 5 steps"), res.status
@@ -355,4 +355,4 @@ def test_tshape_start_frame_timeouts_are_retried_then_refused(tshape_scene):
     inj = FaultInjector([Fault("drop", 0, 1000)], clock=lambda: world.time)
     res = tshape_scene.run(inj.source(world), CommandMonitor(world), inj.now, None)
     assert res.status.startswith("aborted: source failed: SourceTimeout"), res.status
-    assert res.steps == 0 and len(inj.fired) == 51  # max_reacquire + 1 attempts
+    assert res.steps == 0 and len(inj.fired) == 51  # max_lost + 1 attempts

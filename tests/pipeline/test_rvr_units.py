@@ -10,12 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from kpservo.hardware.safety import EStop, SafeActuator, SafetyStop
 from kpservo.pipeline.rvr import (
-    EStop,
     ExcitationConfig,
     PlanarModel,
-    SafeActuator,
-    SafetyStop,
     infer_kind,
     plan_turn_drive_turn,
     wrap_angle,

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from kpservo.vision.matchers.crop import CropMatcher
 from kpservo.vision.matchers.orb import OrbMatcher
 from kpservo.vision.matchers.protocol import Features, Matcher, MatcherBase, Matches
 from kpservo.vision.matchers.sift import SiftMatcher
 
 __all__ = [
+    "CropMatcher",
     "Features",
     "Matcher",
     "MatcherBase",
