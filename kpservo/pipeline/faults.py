@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from kpservo.pipeline.protocols import SourceTimeout
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.vision.camera import RGBDFrame
 
 FRAME_FAULTS = ("drop", "freeze", "late", "depth_storm", "occluder")
 TRACKER_FAULTS = ("garbage_tracker",)
@@ -290,16 +290,18 @@ class FaultInjector:
         raise KeyboardInterrupt(f"injected Ctrl-C at command {i}")
 
 
-class FaultySource:
-    """An ``RGBDSource`` with the injector's frame faults (see ``FaultInjector``)."""
+class _Faulty:
+    """Holds the wrapped device (``inner``) and the injector that carries the faults out."""
 
-    def __init__(self, source: Any, injector: FaultInjector) -> None:
-        self.inner = source
+    def __init__(self, inner: Any, injector: FaultInjector) -> None:
+        self.inner = inner
         self.injector = injector
 
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self.inner.intrinsics
+
+class FaultySource(_Faulty):
+    """An ``RGBDSource`` with the injector's frame faults (see ``FaultInjector``)."""
+
+    intrinsics = property(lambda self: self.inner.intrinsics, doc="the wrapped source's")
 
     def capture(self) -> RGBDFrame:
         return self.injector._capture(self.inner)
@@ -308,16 +310,10 @@ class FaultySource:
         self.inner.close()
 
 
-class FaultyActuator:
+class FaultyActuator(_Faulty):
     """An ``Actuator`` with the injector's actuator faults; ``stop`` always reaches the robot."""
 
-    def __init__(self, actuator: Any, injector: FaultInjector) -> None:
-        self.inner = actuator
-        self.injector = injector
-
-    @property
-    def num_inputs(self) -> int:
-        return self.inner.num_inputs
+    num_inputs = property(lambda self: self.inner.num_inputs, doc="the wrapped actuator's")
 
     def apply(self, u: np.ndarray, dt: float) -> None:
         self.injector._apply(self.inner, u, dt)
@@ -326,12 +322,11 @@ class FaultyActuator:
         self.inner.stop()
 
 
-class FaultyTracker:
+class FaultyTracker(_Faulty):
     """A tracker whose ``step`` returns garbage while a ``garbage_tracker`` fault is active."""
 
     def __init__(self, tracker: Any, injector: FaultInjector) -> None:
-        self.inner = tracker
-        self.injector = injector
+        super().__init__(tracker, injector)
         self.name = f"faulty({getattr(tracker, 'name', type(tracker).__name__)})"
 
     def __getattr__(self, name: str) -> Any:  # reset, reset_anchored, track, ...
@@ -358,9 +353,7 @@ class CommandMonitor:
         self.stops = 0
         self.last = ""
 
-    @property
-    def num_inputs(self) -> int:
-        return self.inner.num_inputs
+    num_inputs = property(lambda self: self.inner.num_inputs, doc="the wrapped actuator's")
 
     def apply(self, u: np.ndarray, dt: float) -> None:
         u = np.array(u, np.float64, copy=True).reshape(-1)

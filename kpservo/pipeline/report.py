@@ -14,12 +14,15 @@ from kpservo.viz.figures import servo_error_plot, singular_value_plot
 
 
 def _servo_metrics(res: ServoResult, final: dict) -> dict:
+    # The true error at the end (``tshape_run.pose_error``): the RMS distance of the body's
+    # top-face points to their goal positions, and the geodesic angle to the goal orientation;
+    # not the batch engine's ``final_error_translation_m`` (the body origin's distance).
     return {
         "converged": bool(res.converged),
         "status": res.status,
         "steps": int(res.steps),
-        "final_error": {
-            "translation_m": float(final["translation_m"]),
+        "final_true_error": {
+            "top_face_rms_m": float(final["translation_m"]),
             "rotation_deg": float(final["rotation_deg"]),
         },
     }

@@ -91,9 +91,9 @@ def test_servo_app_with_saved_identification(tshape_identification, tmp_path):
     for stage in ("servo", "gt_servo"):
         assert isinstance(m[stage]["converged"], bool)
         assert m[stage]["steps"] >= 1
-        assert m[stage]["final_error"]["translation_m"] >= 0
-        assert m[stage]["final_error"]["rotation_deg"] >= 0
-    assert m["servo"]["converged"] and m["servo"]["final_error"]["translation_m"] < 5e-3
+        assert m[stage]["final_true_error"]["top_face_rms_m"] >= 0
+        assert m[stage]["final_true_error"]["rotation_deg"] >= 0
+    assert m["servo"]["converged"] and m["servo"]["final_true_error"]["top_face_rms_m"] < 5e-3
     assert len(m["identification"]["singular_values"]["translation_m"]) == 3
     assert len(m["identification"]["M"]) == 3
     for name in ("steps.csv", "fig5_servo_error.png", "fig7_singular_values.png", "run.rrd"):

@@ -37,14 +37,15 @@ class AnalysisConfig:
         seed: RANSAC key base.
     """
 
-    depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
-    estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
+    # (grouped by the stage that reads them: keypoints, then matching, then pose and PCA)
     min_displacement_px: float = 10.0
     max_seeds: int = 1000
     tracker: str = "lk"
+    depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
     num_refs: int = 12
     xfeat_top_k: int = 1024
     mask_dilate_px: int = 8
+    estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
     ratio_threshold: float = 10.0
     seed: int = 0
 

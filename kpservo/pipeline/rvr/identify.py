@@ -42,14 +42,6 @@ class RVRIdentifyConfig:
     pivot_min_rotation_deg: float = 5.0
 
 
-def _unwrap_rotation(qd: np.ndarray, d_t: int, d_r: int) -> np.ndarray:
-    """(T+1, d) trimmed q -> the same with a single rotation coordinate unwrapped in time."""
-    qd = np.array(qd, np.float64)
-    if d_r == 1:
-        qd[:, d_t] = np.unwrap(qd[:, d_t])
-    return qd
-
-
 def identify_rvr(
     frames: Sequence[RGBDFrame],
     commands: np.ndarray,
@@ -107,6 +99,14 @@ def identify_rvr(
     except ValueError as e:  # the commanded DoF was not found: keep the reason in the record
         info["axis_error"] = str(e)
     return ident
+
+
+def _unwrap_rotation(qd: np.ndarray, d_t: int, d_r: int) -> np.ndarray:
+    """(T+1, d) trimmed q -> the same with a single rotation coordinate unwrapped in time."""
+    qd = np.array(qd, np.float64)
+    if d_r == 1:
+        qd[:, d_t] = np.unwrap(qd[:, d_t])
+    return qd
 
 
 @dataclasses.dataclass(frozen=True)
