@@ -16,7 +16,7 @@ work is done. Checked in-process where each entry point validates:
 
 Each table also has accepted controls (the shipped defaults) so that a refusal cannot come from
 a broken fixture. Rows marked xfail (strict) are refusals still missing where this change may not
-edit (scripts/, kpservo/pipeline/servo.py, kpservo/pipeline/rvr.py, kpservo/batch/ablation.py).
+edit (scripts/, kpservo/pipeline/servo.py, kpservo/pipeline/rvr/, kpservo/batch/ablation.py).
 Two subprocesses show that a bad config makes a real process exit non-zero with the message
 before it writes anything.
 """
@@ -470,13 +470,13 @@ def frozen_configs() -> dict[str, type]:
     from kpservo.pipeline.estimate import PoseEstimatorConfig
     from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
     from kpservo.pipeline.rvr import AxisServoConfig, ExcitationConfig, TrackingConfig
-    from kpservo.pipeline.servo import ControllerConfig
+    from kpservo.pipeline.servo import ControllerConfig, ServoConfig
     from kpservo.sim.rvr import RVRTwinConfig
     from kpservo.sim.tshape import TShapeConfig
 
     classes = (EngineConfig, PoseEstimatorConfig, DepthSamplingConfig, IdentificationConfig,
                AxisServoConfig, ExcitationConfig, TrackingConfig, ControllerConfig,
-               RVRTwinConfig, TShapeConfig)  # fmt: skip
+               ServoConfig, RVRTwinConfig, TShapeConfig)  # fmt: skip
     return {c.__name__: c for c in classes}
 
 
@@ -494,6 +494,11 @@ def frozen_configs() -> dict[str, type]:
         ("AxisServoConfig", {"kp": math.nan}, r"need kp > 0 and kd >= 0"),
         ("AxisServoConfig", {"max_steps": 0}, r"max_steps must be >= 1"),
         ("AxisServoConfig", {"max_linear_m_s": -0.4}, r"velocity limits must be positive"),
+        # the fault limits of the one servo loop, under one name on both paths
+        ("AxisServoConfig", {"max_lost": -1}, r"max_lost >= 0"),
+        ("AxisServoConfig", {"max_innovation_t_m": 0.0}, r"max_innovation_t_m must be positive"),
+        ("ServoConfig", {"max_lost": -1}, r"max_lost must be >= 0"),
+        ("ServoConfig", {"max_innovation_r_deg": -5.0}, r"max_innovation_r_deg must be positive"),
         ("TrackingConfig", {"min_inliers": 2}, r"min_inliers must be >= 3"),
         ("RVRTwinConfig", {"dt_s": 0.0}, r"dt_s=0\.0: must be positive"),
         # the pipeline's own configs
