@@ -133,6 +133,7 @@ def tables_markdown(tables: dict, methods: list[str], threshold: float) -> str:
 def main(cfg: DictConfig) -> dict:
     import numpy as np
 
+    from kpservo.geometry.se2 import wrap_angle
     from kpservo.pipeline.estimate import PoseEstimatorConfig
     from kpservo.pipeline.rvr import (
         METHODS,
@@ -142,7 +143,6 @@ def main(cfg: DictConfig) -> dict:
         infer_kind,
         load_sequence,
         make_sim_sequences,
-        wrap_angle,
     )
 
     c: RVRAnalysisConf = OmegaConf.to_object(cfg)

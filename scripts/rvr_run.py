@@ -526,7 +526,7 @@ def do_servo(a, dev: Devices, run: Path, estop) -> dict:
         s_true = truth()["s"]
         err = s_true - res.goal
         if dof == "rotation":
-            from kpservo.pipeline.rvr import wrap_angle
+            from kpservo.geometry.se2 import wrap_angle
 
             err = float(wrap_angle(err))
         out["true_final"] = unit(s_true)

@@ -183,3 +183,16 @@ def axis_angle_matrix(axis, angle):
     k = np.asarray(axis, float)
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+
+
+def log_np(R):
+    """Axis-angle of rotation matrices in NumPy float64 (θ ∈ [0, π]): R (..., 3, 3) -> (..., 3).
+
+    For the shell's float64 analysis (twin tables, plans); ``log`` is the jitted float32 path.
+    SciPy's conversion, which is accurate near π in float64, wrapped here so that no other
+    module needs its own rotation library.
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, np.float64)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-1])

@@ -127,8 +127,9 @@ def tshape_scene(seed: int, world, ident=None) -> Scene:
 
 def twin_scene(seed: int, twin) -> Scene:
     """An RVR twin scene: even seeds drive along the discovered axis, odd seeds turn about it."""
+    from kpservo.geometry.se2 import wrap_angle
     from kpservo.pipeline.identification import record_excitation
-    from kpservo.pipeline.rvr import AxisServo, ExcitationConfig, identify_rvr, wrap_angle
+    from kpservo.pipeline.rvr import AxisServo, ExcitationConfig, identify_rvr
 
     rng = np.random.default_rng([seed, 0x7A1])
     kind = "translation" if seed % 2 == 0 else "rotation"

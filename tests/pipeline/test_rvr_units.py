@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from kpservo.geometry.se2 import integrate as integrate_se2
 from kpservo.hardware.safety import EStop, SafeActuator, SafetyStop
 from kpservo.pipeline.rvr import (
     ExcitationConfig,
@@ -18,7 +19,7 @@ from kpservo.pipeline.rvr import (
     plan_turn_drive_turn,
     wrap_angle,
 )
-from kpservo.sim.rvr import RVRTwin, RVRTwinConfig, body_velocity, integrate_se2
+from kpservo.sim.rvr import RVRTwin, RVRTwinConfig, body_velocity
 
 
 def test_excitation_matches_the_paper():

@@ -31,7 +31,6 @@ from kpservo.pipeline.rvr.excitation import (
     SLOT_OF_DOF,
     ExcitationConfig,
     infer_kind,
-    wrap_angle,
 )
 from kpservo.pipeline.rvr.identify import AxisModel, RVRIdentifyConfig, identify_rvr
 from kpservo.pipeline.rvr.planar import (
@@ -79,5 +78,4 @@ __all__ = [
     "plan_turn_drive_turn",
     "record_sequence_folder",
     "scalar_config",
-    "wrap_angle",
 ]

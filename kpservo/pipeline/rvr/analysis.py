@@ -10,6 +10,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from kpservo.geometry import so3
+from kpservo.geometry.se3 import Pose
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig
 from kpservo.pipeline.rvr.excitation import KINDS, infer_kind
@@ -200,8 +202,6 @@ def analyse_sequence(
     ``active_dof`` compares the RMS translation with the RMS rotation times the keypoints' RMS
     radius (both metres of body-point motion).
     """
-    from scipy.spatial.transform import Rotation
-
     from kpservo.vision.quality import frame_quality, tracking_quality
 
     cfg = cfg or AnalysisConfig()
@@ -234,10 +234,10 @@ def analyse_sequence(
     from kpservo.vision.quality import reprojection_residual_px
 
     for k, e in enumerate(ests):
-        q = frame_quality(_PoseNP(e.R, e.t), e.inliers, P[0], uv[k], intr)
+        q = frame_quality(Pose(e.R, e.t), e.inliers, P[0], uv[k], intr)
         n_in[k], r_in[k] = q.num_inliers, q.residual_px
         if k and e.inliers.any():
-            r = reprojection_residual_px(_PoseNP(e.R, e.t), P[0][e.inliers], uv[k][e.inliers],
+            r = reprojection_residual_px(Pose(e.R, e.t), P[0][e.inliers], uv[k][e.inliers],
                                          intr)  # fmt: skip
             kp_res_sum[e.inliers] += r
             kp_res_n[e.inliers] += 1
@@ -245,7 +245,7 @@ def analyse_sequence(
     inl0 = valid[0] & np.any(np.stack([e.inliers for e in ests[1:]]), axis=0)
     c = P[0][inl0].astype(np.float64).mean(axis=0) if inl0.any() else np.zeros(3)
     trans = np.einsum("kij,j->ki", R, c) + t - c
-    rotvec = Rotation.from_matrix(R).as_rotvec()
+    rotvec = so3.log_np(R)
     use = ok.copy()
     use[0] = False  # frame 0 is I_0 itself (identity, zero): adds nothing to the PCA
     if use.sum() < 2:
@@ -258,7 +258,7 @@ def analyse_sequence(
     prev = np.eye(3)
     for k in range(1, T1):
         if ok[k]:
-            inc = Rotation.from_matrix(R[k] @ prev.T).as_rotvec()
+            inc = so3.log_np(R[k] @ prev.T)
             cum[k] = cum[k - 1] + float(axis @ inc)
             prev = R[k]
         else:
@@ -279,9 +279,3 @@ def analyse_sequence(
         active_dof=active, sigma_ratio=ratio, rank1=ratio > cfg.ratio_threshold,
         uv=uv, visible=vis, kp_residual_px=kp_res, seconds=time.perf_counter() - t_start,
     )  # fmt: skip
-
-
-@dataclasses.dataclass(frozen=True)
-class _PoseNP:
-    R: np.ndarray
-    t: np.ndarray

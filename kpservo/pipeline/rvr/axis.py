@@ -19,10 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpservo.control.pd import make_pd_controller, pd_init, pd_restart, pd_step
+from kpservo.geometry.se2 import wrap_angle
 from kpservo.pipeline.estimate import PoseEstimate
 from kpservo.pipeline.identification import Identification
 from kpservo.pipeline.loop import InnovationGate, ServoLoop, ServoResult
-from kpservo.pipeline.rvr.excitation import INPUT_OF_DOF, SLOT_OF_DOF, wrap_angle
+from kpservo.pipeline.rvr.excitation import INPUT_OF_DOF, SLOT_OF_DOF
 from kpservo.pipeline.rvr.identify import AxisModel
 from kpservo.pipeline.rvr.tracking import PoseTracker, TrackingConfig
 from kpservo.vision.camera import RGBDFrame

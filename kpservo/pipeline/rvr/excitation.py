@@ -15,11 +15,6 @@ INPUT_OF_DOF = {"translation": 0, "rotation": 1}  # u = [v, ω]
 SLOT_OF_DOF = {"translation": 0, "rotation": 3}  # first entry of q_t / q_r in the (6,) layout
 
 
-def wrap_angle(a):
-    """Angle(s) in radians -> the same in (−π, π]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, np.float64), 2 * np.pi)
-
-
 # ---- excitation ---------------------------------------------------------------------------
 
 

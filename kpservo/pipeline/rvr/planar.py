@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from kpservo.geometry import so3
+from kpservo.geometry.se2 import wrap_angle
 from kpservo.pipeline.estimate import PoseEstimate
 from kpservo.pipeline.identification import Identification
 from kpservo.pipeline.loop import ServoLoop, ServoResult
 from kpservo.pipeline.rvr.axis import AxisServoConfig, ScalarPolicy, _ScalarPD, innovation_gate
-from kpservo.pipeline.rvr.excitation import wrap_angle
 from kpservo.pipeline.rvr.identify import AxisModel
 from kpservo.pipeline.rvr.tracking import PoseTracker
 from kpservo.vision.camera import RGBDFrame
@@ -78,9 +79,7 @@ class PlanarModel:
         displacement along forward/left and the turn about the normal."""
         R = np.asarray(R, np.float64)
         c = R @ self.pivot + np.asarray(t, np.float64) - self.pivot
-        from scipy.spatial.transform import Rotation
-
-        psi = float(self.normal @ Rotation.from_matrix(R).as_rotvec())
+        psi = float(self.normal @ so3.log_np(R))
         return np.array([self.forward @ c, self.left @ c, float(wrap_angle(psi))])
 
 
