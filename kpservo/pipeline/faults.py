@@ -41,8 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from kpservo.pipeline.protocols import SourceTimeout
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame, SourceTimeout
 
 FRAME_FAULTS = ("drop", "freeze", "late", "depth_storm", "occluder")
 TRACKER_FAULTS = ("garbage_tracker",)

@@ -19,7 +19,8 @@ import numpy as np
 from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_report
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.protocols import Actuator, RGBDSource
-from kpservo.vision.camera import DEPTH_METHODS, Intrinsics, RGBDFrame, frame_points
+from kpservo.rgbd import Intrinsics, RGBDFrame
+from kpservo.vision.camera import DEPTH_METHODS, frame_points
 from kpservo.vision.matchers.protocol import mask_keep
 from kpservo.vision.motion import (
     background_median,

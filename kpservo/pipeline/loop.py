@@ -33,7 +33,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from kpservo.pipeline.protocols import Actuator, RGBDSource
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame
 
 
 @dataclass

@@ -10,9 +10,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from kpservo.vision.camera import Intrinsics, RGBDFrame, SourceTimeout
+from kpservo.rgbd import Intrinsics, RGBDFrame
 
-__all__ = ["Actuator", "RGBDSource", "SourceTimeout"]
+__all__ = ["Actuator", "RGBDSource"]
 
 
 @runtime_checkable

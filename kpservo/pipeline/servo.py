@@ -24,7 +24,8 @@ from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimator
 from kpservo.pipeline.identification import DepthSamplingConfig, Identification
 from kpservo.pipeline.loop import InnovationGate, ServoLoop, ServoResult
 from kpservo.pipeline.protocols import Actuator, RGBDSource
-from kpservo.vision.camera import RGBDFrame, frame_points
+from kpservo.rgbd import RGBDFrame
+from kpservo.vision.camera import frame_points
 from kpservo.vision.matchers import make_matcher
 from kpservo.vision.trackers import make_tracker
 from kpservo.vision.trackers.anchored import AnchoredLKTracker

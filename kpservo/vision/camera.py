@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from kpservo.geometry.pinhole import back_project_points, project_points
-from kpservo.rgbd import Intrinsics, RGBDFrame, SourceTimeout  # noqa: F401  (the frame types)
+from kpservo.rgbd import Intrinsics, RGBDFrame
 
 
 def project(points: np.ndarray, intr: Intrinsics) -> np.ndarray:

@@ -12,7 +12,8 @@ import pytest
 
 from kpservo.hardware import oakd
 from kpservo.hardware.oakd import OakDCamera, OakDError
-from kpservo.pipeline.protocols import RGBDSource, SourceTimeout
+from kpservo.pipeline.protocols import RGBDSource
+from kpservo.rgbd import SourceTimeout
 
 
 def test_missing_depthai_is_a_clear_error(monkeypatch):

@@ -294,7 +294,7 @@ def no_devices(monkeypatch):
 def tiny_recording(tmp_path_factory) -> Path:
     """A one-frame recording: the replay camera that lets Devices reach the RVR's settings."""
     from kpservo.hardware.recording import Recorder
-    from kpservo.vision.camera import Intrinsics, RGBDFrame
+    from kpservo.rgbd import Intrinsics, RGBDFrame
 
     intr = Intrinsics(20.0, 20.0, 7.5, 5.5, 16, 12)
     run = tmp_path_factory.mktemp("replay") / "rec"

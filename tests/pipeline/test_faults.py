@@ -25,8 +25,7 @@ from kpservo.pipeline.faults import (
     random_faults,
 )
 from kpservo.pipeline.loop import stale_reason
-from kpservo.pipeline.protocols import SourceTimeout
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.rgbd import Intrinsics, RGBDFrame, SourceTimeout
 
 K = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
 DT = 0.1

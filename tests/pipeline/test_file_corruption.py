@@ -44,7 +44,7 @@ from kpservo.hardware.recording import Recorder
 from kpservo.hardware.replay import RecordingError, ReplaySource
 from kpservo.identify import discover_config_space, fit_input_map_report
 from kpservo.pipeline.identification import Identification
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.rgbd import Intrinsics, RGBDFrame
 
 SETTINGS = dict(
     derandomize=True,

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from kpservo.pipeline.loop import InnovationGate, ServoLoop
-from kpservo.pipeline.protocols import SourceTimeout
-from kpservo.vision.camera import Intrinsics, RGBDFrame
+from kpservo.rgbd import Intrinsics, RGBDFrame, SourceTimeout
 
 K = Intrinsics(50.0, 50.0, 7.5, 5.5, 16, 12)
 

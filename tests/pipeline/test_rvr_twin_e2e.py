@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from kpservo.geometry.se2 import wrap_angle
 from kpservo.pipeline.identification import Identification, record_excitation
 from kpservo.pipeline.rvr import (
     AnalysisConfig,
@@ -22,7 +23,6 @@ from kpservo.pipeline.rvr import (
     PlanarServo,
     analyse_sequence,
     identify_rvr,
-    wrap_angle,
 )
 from kpservo.sim.rvr import RVRTwin, RVRTwinConfig
 

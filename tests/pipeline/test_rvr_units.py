@@ -11,13 +11,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kpservo.geometry.se2 import integrate as integrate_se2
+from kpservo.geometry.se2 import wrap_angle
 from kpservo.hardware.safety import EStop, SafeActuator, SafetyStop
 from kpservo.pipeline.rvr import (
     ExcitationConfig,
     PlanarModel,
     infer_kind,
     plan_turn_drive_turn,
-    wrap_angle,
 )
 from kpservo.sim.rvr import RVRTwin, RVRTwinConfig, body_velocity
 

@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kpservo.geometry import Pose
-from kpservo.vision.camera import Intrinsics, project
+from kpservo.rgbd import Intrinsics
+from kpservo.vision.camera import project
 from kpservo.vision.quality import (
     frame_quality,
     reprojection_residual_px,

@@ -16,7 +16,8 @@ from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig
 from kpservo.pipeline.rvr.excitation import KINDS, infer_kind
 from kpservo.pipeline.rvr.tracking import Reidentifier
-from kpservo.vision.camera import RGBDFrame, frame_points
+from kpservo.rgbd import RGBDFrame
+from kpservo.vision.camera import frame_points
 from kpservo.vision.trackers import make_tracker
 
 METHODS = ("xfeat+rotref", "lk", "sift")

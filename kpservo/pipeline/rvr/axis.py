@@ -26,7 +26,7 @@ from kpservo.pipeline.loop import InnovationGate, ServoLoop, ServoResult
 from kpservo.pipeline.rvr.excitation import INPUT_OF_DOF, SLOT_OF_DOF
 from kpservo.pipeline.rvr.identify import AxisModel
 from kpservo.pipeline.rvr.tracking import PoseTracker, TrackingConfig
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,7 +25,7 @@ from kpservo.pipeline.identification import (
     identify_from_frames,
 )
 from kpservo.pipeline.rvr.excitation import INPUT_OF_DOF, KINDS, SLOT_OF_DOF, infer_kind
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame
 
 
 @dataclasses.dataclass(frozen=True)

@@ -23,7 +23,7 @@ from kpservo.pipeline.loop import ServoLoop, ServoResult
 from kpservo.pipeline.rvr.axis import AxisServoConfig, ScalarPolicy, _ScalarPD, innovation_gate
 from kpservo.pipeline.rvr.identify import AxisModel
 from kpservo.pipeline.rvr.tracking import PoseTracker
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,7 +16,7 @@ import numpy as np
 
 from kpservo.pipeline.identification import record_excitation
 from kpservo.pipeline.rvr.excitation import KINDS, ExcitationConfig
-from kpservo.vision.camera import RGBDFrame
+from kpservo.rgbd import RGBDFrame
 
 
 def load_sequence(path: str | Path) -> tuple[list[RGBDFrame], np.ndarray, dict]:

@@ -11,7 +11,8 @@ import numpy as np
 
 from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig, Identification
-from kpservo.vision.camera import RGBDFrame, frame_points
+from kpservo.rgbd import RGBDFrame
+from kpservo.vision.camera import frame_points
 from kpservo.vision.matchers import CropMatcher, make_matcher
 from kpservo.vision.trackers import make_tracker
 
