@@ -39,8 +39,7 @@ import sys
 import warnings
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout
+REPO = Path(__file__).resolve().parents[1]  # conf/hardware/ lies beside scripts/
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE, EXIT_STOPPED, EXIT_DEVICE = 0, 1, 2, 3, 4
 MODES = ("record-translation", "record-rotation", "identify", "servo")
@@ -107,6 +106,149 @@ def _conf(name: str) -> dict:
     return out
 
 
+# Controller and estimator settings, named as in the apps (conf/controller/, the apps'
+# estimator group): a YAML file (--config) with these sections and --set SECTION.KEY=VALUE
+# overrides on top. Each section maps onto one config class; its __post_init__ checks values.
+SETTINGS_SECTIONS = ("controller", "estimator", "tracking")
+
+
+def _settings_classes() -> dict:
+    from kpservo.pipeline.estimate import PoseEstimatorConfig
+    from kpservo.pipeline.rvr import AxisServoConfig, TrackingConfig
+
+    return {"controller": AxisServoConfig, "estimator": PoseEstimatorConfig,
+            "tracking": TrackingConfig}  # fmt: skip
+
+
+def _plain_fields(cls) -> dict:
+    """Field name -> default of a config class's plain (non-nested) fields."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING and not dataclasses.is_dataclass(f.default):
+            out[f.name] = f.default
+    return out
+
+
+def _typed(where: str, value, default):
+    """value checked against the type of the field's default (an int may stand for a float;
+    null only where the default is None, which marks an optional number)."""
+    if value is None:
+        if default is not None:
+            raise UsageError(f"{where} may not be null")
+        return None
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if default is None or (isinstance(default, float) and not isinstance(default, bool)):
+        if not number:
+            raise UsageError(f"{where} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise UsageError(f"{where} must be finite, got {value}")
+        return float(value)
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = number and isinstance(value, int)
+    else:
+        ok = isinstance(value, type(default))
+    if not ok:
+        raise UsageError(f"{where} must be {type(default).__name__}, got {value!r}")
+    return value
+
+
+def settings(a: argparse.Namespace) -> dict[str, dict]:
+    """The --config file's sections with the --set overrides applied: {section: {key: value}},
+    every key known and of its field's type (UsageError naming the key otherwise)."""
+    import yaml
+
+    raw: dict[str, dict] = {name: {} for name in SETTINGS_SECTIONS}
+    if a.config is not None:
+        if not a.config.is_file():
+            raise UsageError(f"--config {a.config}: no such file")
+        try:
+            data = yaml.safe_load(a.config.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise UsageError(f"--config {a.config}: not valid YAML: {e}") from e
+        if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+            raise UsageError(f"--config {a.config}: expected sections {SETTINGS_SECTIONS}")
+        for name, section in data.items():
+            if name not in raw:
+                raise UsageError(f"--config {a.config}: unknown section {name!r}; "
+                                 f"known: {list(SETTINGS_SECTIONS)}")  # fmt: skip
+            raw[name].update(section)
+    for item in a.set:
+        key, eq, text = item.partition("=")
+        name, dot, field = key.partition(".")
+        if not (eq and dot and field) or name not in raw:
+            raise UsageError(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of "
+                             f"{list(SETTINGS_SECTIONS)}")  # fmt: skip
+        raw[name][field] = yaml.safe_load(text)
+    classes = _settings_classes()
+    out = {}
+    for name, section in raw.items():
+        known = _plain_fields(classes[name])
+        unknown = sorted(set(section) - set(known))
+        if unknown:
+            raise UsageError(f"{name}: unknown setting(s) {unknown}; known: {sorted(known)}")
+        out[name] = {k: _typed(f"{name}.{k}", v, known[k]) for k, v in section.items()}
+    return out
+
+
+def servo_config(a: argparse.Namespace):
+    """-> (AxisServoConfig of this run, notes): its defaults, the settings, --matcher and
+    --max-steps. The servo's own command limits (controller.max_linear_m_s/max_angular_rad_s)
+    may not exceed the safety caps in front of the robot (conf/hardware/limits.yaml or --max-*):
+    set above a cap explicitly, they are refused by name; a default above a lowered cap is
+    lowered to it, with a warning that the run's result.json keeps in ``notes``."""
+    import dataclasses
+
+    from kpservo.pipeline.estimate import PoseEstimatorConfig
+    from kpservo.pipeline.rvr import AxisServoConfig, TrackingConfig
+
+    st = settings(a)
+    try:
+        est = PoseEstimatorConfig(**st["estimator"])
+        tracking = TrackingConfig(**{"matcher": a.matcher, **st["tracking"]}, estimator=est)
+        cfg = AxisServoConfig(**{"max_steps": a.max_steps, **st["controller"]},
+                              tracking=tracking)  # fmt: skip
+    except (TypeError, ValueError) as e:
+        raise UsageError(f"settings: {e}") from e
+    caps, notes = safety_caps(a), []
+    for name in ("max_linear_m_s", "max_angular_rad_s"):
+        value, cap = getattr(cfg, name), caps[name]
+        if value <= cap:
+            continue
+        if name in st["controller"]:
+            raise UsageError(
+                f"controller.{name}={value} exceeds the safety cap {cap} (conf/hardware/"
+                f"limits.yaml or --{name[:-6].replace('_', '-')}): lower one or raise the other"
+            )
+        notes.append(f"servo limit {name} lowered from its default {value} to the safety cap {cap}")
+        warnings.warn(notes[-1], RuntimeWarning, stacklevel=2)
+        cfg = dataclasses.replace(cfg, **{name: cap})
+    return cfg, notes
+
+
+def safety_caps(a: argparse.Namespace) -> dict[str, float]:
+    """The SafeActuator's caps: conf/hardware/limits.yaml unless --max-* overrides. With the
+    real robot they may not exceed its driver limits (conf/hardware/rvr.yaml): refused by name."""
+    c = _conf("limits")
+    caps = {
+        "max_linear_m_s": c["max_linear_m_s"] if a.max_linear is None else a.max_linear,
+        "max_angular_rad_s": c["max_angular_rad_s"] if a.max_angular is None else a.max_angular,
+        "max_duration_s": c["max_duration_s"] if a.max_duration is None else a.max_duration,
+    }
+    if a.robot == "rvr":
+        robot = _conf("rvr")
+        for name in ("max_linear_m_s", "max_angular_rad_s"):
+            if caps[name] > robot[name]:
+                raise UsageError(
+                    f"safety cap {name}={caps[name]} exceeds the robot's limit {robot[name]} "
+                    "(conf/hardware/rvr.yaml)"
+                )
+    return caps
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -129,6 +271,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--relative", action="store_true", help="servo goal relative to the start")
     p.add_argument("--max-steps", type=int, default=200, help="servo step limit")
     p.add_argument("--matcher", default="sift", help="servo acquisition matcher")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="YAML with controller:, estimator:, tracking: sections (servo)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one setting, e.g. --set controller.kp=0.3 (repeatable)",
+    )
     p.add_argument("--max-linear", type=float, default=None, help="cap on |v|, m/s")
     p.add_argument("--max-angular", type=float, default=None, help="cap on |ω|, rad/s")
     p.add_argument("--max-duration", type=float, default=None, help="run time limit, s")
@@ -188,6 +343,11 @@ def check_args(a: argparse.Namespace) -> None:
         raise UsageError(f"--max-steps must be >= 1, got {a.max_steps}")
     for name in ("limits", "oakd", "rvr", "sim"):  # every hardware file, before any device
         _conf(name)
+    safety_caps(a)
+    if a.mode == "servo" or a.config is not None or a.set:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # said again when the servo starts
+            servo_config(a)  # settings refused by name before any device opens
     if a.sim_start is not None:
         _parse_pose(a.sim_start)
 
@@ -309,13 +469,10 @@ class Devices:
 def safe_actuator(a, dev: Devices, estop):
     from kpservo.hardware.safety import SafeActuator
 
-    c = _conf("limits")
     twin = dev.twin
     return SafeActuator(
         dev.robot,
-        max_linear_m_s=c["max_linear_m_s"] if a.max_linear is None else a.max_linear,
-        max_angular_rad_s=c["max_angular_rad_s"] if a.max_angular is None else a.max_angular,
-        max_duration_s=c["max_duration_s"] if a.max_duration is None else a.max_duration,
+        **safety_caps(a),
         workspace=dev.workspace(),
         estop=estop,
         # The twin's clock is simulated: limit simulated time, not wall time.
@@ -456,26 +613,20 @@ def frame_clock(dev: Devices):
 
 
 def do_servo(a, dev: Devices, run: Path, estop) -> dict:
+    import dataclasses
+
     import numpy as np
 
     from kpservo.hardware.recording import Recorder, RecordingActuator, RecordingSource
     from kpservo.pipeline.identification import Identification
-    from kpservo.pipeline.rvr import AxisServo, AxisServoConfig, TrackingConfig
+    from kpservo.pipeline.rvr import AxisServo
 
     ident = Identification.load(a.ident)
     side = a.ident.with_suffix(".json")
     info = json.loads(side.read_text()) if side.is_file() else {}
     ref_pose = info.get("sim_reference_pose_2d")
     _start_twin(dev, a, list(ref_pose) if ref_pose else [0.0, 0.0, 0.0])
-    c = _conf("limits")
-    cfg = AxisServoConfig(
-        tracking=TrackingConfig(matcher=a.matcher),
-        max_linear_m_s=min(c["max_linear_m_s"] if a.max_linear is None else a.max_linear, 0.4),
-        max_angular_rad_s=min(
-            c["max_angular_rad_s"] if a.max_angular is None else a.max_angular, 1.5
-        ),
-        max_steps=a.max_steps,
-    )
+    cfg, notes = servo_config(a)
     servo = AxisServo(ident, cfg)
     dof = servo.axis.dof
     goal = float(a.goal) if dof == "translation" else math.radians(a.goal)
@@ -521,6 +672,10 @@ def do_servo(a, dev: Devices, run: Path, estop) -> dict:
         "final_estimate": unit(float(res.log["s"][-1])) if len(res.log["s"]) else None,
         "median_step_compute_s": float(np.median(res.log["step_s"])) if len(res.log["s"]) else None,
         "recording": str(run / "recording"),
+        "controller": {k: getattr(cfg, k) for k in _plain_fields(type(cfg))},
+        "estimator": dataclasses.asdict(cfg.tracking.estimator),
+        "safety_caps": safety_caps(a),
+        "notes": notes,
     }
     if truth is not None:
         s_true = truth()["s"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -56,11 +57,17 @@ def test_record_identify_servo_on_the_twin(tmp_path):
     assert not (tmp_path / "ident" / "recording").exists()  # nothing new was captured
 
     npz = tmp_path / "ident" / "identification.npz"
-    p = run(["servo", "--ident", str(npz), "--goal", "0.1", "--relative", "--name", "servo"],
-            tmp_path)  # fmt: skip
+    cfg = tmp_path / "settings.yaml"
+    cfg.write_text("controller:\n  kd: 0.25\nestimator:\n  threshold_m: 0.025\n")
+    p = run(["servo", "--ident", str(npz), "--goal", "0.1", "--relative", "--name", "servo",
+             "--config", str(cfg), "--set", "controller.kp=0.3"], tmp_path)  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
     r = result(tmp_path, "servo")
     assert r["converged"] and r["dof"] == "translation"
+    # The settings reached the servo (and are recorded with the run), the rest stay defaults.
+    assert (r["controller"]["kp"], r["controller"]["kd"]) == (0.3, 0.25)
+    assert r["estimator"]["threshold_m"] == 0.025 and r["estimator"]["num_hypotheses"] == 256
+    assert r["controller"]["max_angular_rad_s"] <= r["safety_caps"]["max_angular_rad_s"]
     assert r["goal"] - r["start"] == pytest.approx(0.1)
     assert abs(r["true_error"]) < 0.02
     m = manifest(Path(r["recording"]))
@@ -139,6 +146,19 @@ def test_velocity_caps_clip_the_commands(tmp_path):
         (["identify"], "needs --kind"),
         (["identify", "--camera", "webcam"], "--camera must be"),
         (["record-translation", "--sim-start", "1,2"], "x,y,deg"),
+        (["record-translation", "--set", "controller.kpp=1"], "unknown setting(s) ['kpp']"),
+        (["record-translation", "--set", "controller.kp=fast"], "controller.kp must be"),
+        (["record-translation", "--set", "estimator.threshold_m=-1"], "threshold_m"),
+        (["record-translation", "--set", "kp=0.3"], "SECTION.KEY=VALUE"),
+        (
+            ["record-translation", "--set", "controller.max_angular_rad_s=2.5"],
+            "exceeds the safety cap 2.0",
+        ),
+        (
+            ["record-translation", "--robot", "rvr", "--camera", "oakd", "--max-angular", "3"],
+            "exceeds the robot's limit 2.0",
+        ),
+        (["record-translation", "--config", "/nonexistent.yaml"], "no such file"),
     ],
 )
 def test_bad_arguments_exit_2_without_touching_a_device(tmp_path, args, message):
@@ -146,6 +166,17 @@ def test_bad_arguments_exit_2_without_touching_a_device(tmp_path, args, message)
     assert p.returncode == 2
     assert message in p.stderr
     assert not any(tmp_path.iterdir())  # no run folder, no recording
+
+
+def test_lowered_cap_lowers_the_servo_limit_with_a_note(tmp_path):
+    """A safety cap below the servo's default command limit: the servo uses the cap, says so."""
+    spec = importlib.util.spec_from_file_location("rvr_run", SCRIPT)
+    rvr_run = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rvr_run)
+    a = rvr_run.parse_args(["servo", "--max-linear", "0.2"])
+    with pytest.warns(RuntimeWarning, match="lowered from its default 0.4 to the safety cap 0.2"):
+        cfg, notes = rvr_run.servo_config(a)
+    assert cfg.max_linear_m_s == 0.2 and cfg.max_angular_rad_s == 1.5 and len(notes) == 1
 
 
 def test_device_and_recording_errors_exit_4(tmp_path):
