@@ -34,7 +34,6 @@ import json
 import logging
 import math
 import platform
-import sys
 import tempfile
 import time
 from dataclasses import field
@@ -44,8 +43,6 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 log = logging.getLogger("kpservo.rvr_analysis")
 

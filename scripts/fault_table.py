@@ -22,7 +22,6 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402

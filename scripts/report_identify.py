@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -34,9 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests" / "identify"))  # the synthetic pose generators
-
-import _synth_poses as synth  # noqa: E402
 
 from kpservo.control import make_pd_controller, pd_init, pd_step  # noqa: E402
 from kpservo.geometry import so3  # noqa: E402
@@ -46,6 +42,7 @@ from kpservo.identify import (  # noqa: E402
     fit_input_map_masked,
     fit_input_map_report,
 )
+from kpservo.identify import synthetic as synth  # noqa: E402
 
 NOISE_T, NOISE_R = 1e-3, float(np.deg2rad(0.1))
 DT, T_EX, STEPS = 0.1, 120, 300

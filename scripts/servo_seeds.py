@@ -13,13 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kpservo.pipeline.estimate import PoseEstimatorConfig  # noqa: E402
 from kpservo.pipeline.identification import IdentificationConfig  # noqa: E402

@@ -1,6 +1,6 @@
 """discover_config_space on synthetic pose sequences (no images).
 
-References: the generators in _synth_poses.py (NumPy float64, known planes/pivots) and a
+References: the generators in kpservo.identify.synthetic (NumPy float64, known planes/pivots) and a
 NumPy float64 SVD for the singular values.
 """
 
@@ -10,7 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _synth_poses import (
+
+from kpservo.geometry import Pose
+from kpservo.identify import ConfigSpace, discover_config_space
+from kpservo.identify.synthetic import (
     Sequence,
     gantry,
     planar,
@@ -22,9 +25,6 @@ from _synth_poses import (
     straight_line,
     turn_in_place,
 )
-
-from kpservo.geometry import Pose
-from kpservo.identify import ConfigSpace, discover_config_space
 
 NOISE_T = 1e-3  # 1 mm
 NOISE_R = np.deg2rad(0.1)

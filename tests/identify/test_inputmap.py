@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _synth_poses import gantry, planar, random_rotation
 
 from kpservo.geometry import Pose
 from kpservo.identify import (
@@ -17,6 +16,7 @@ from kpservo.identify import (
     fit_input_map_masked,
     fit_input_map_report,
 )
+from kpservo.identify.synthetic import gantry, planar, random_rotation
 
 
 def f32(x):

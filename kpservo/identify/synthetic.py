@@ -1,4 +1,6 @@
-"""Synthetic pose sequences for the identification tests (NumPy float64, seeded Generators).
+"""Synthetic pose sequences with known planes, pivots and input maps (NumPy float64, seeded).
+
+References for the identification tests and figures (tests/identify, scripts/report_identify.py).
 
 A "mechanism" is a rigid body whose material point ``c0`` (the pivot, camera frame at the
 reference pose) is driven by translation actuators along fixed camera-frame directions and
@@ -14,8 +16,6 @@ displacement ``c_k − c0`` is then exactly linear in the inputs, and so is ``lo
 rotation axes are parallel (planar). Pose noise is a small rigid motion about the keypoint
 centroid (what Kabsch–Umeyama's error looks like: t and R errors are correlated through the
 centroid), or independent t / R noise with ``noise_about="origin"``.
-
-Also imported by scripts/report_identify.py.
 """
 
 from __future__ import annotations
@@ -24,15 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kpservo.geometry import so3
+
 
 def rodrigues(r: np.ndarray) -> np.ndarray:
-    """(3,) axis-angle -> (3, 3) rotation (float64, Rodrigues)."""
+    """(3,) axis-angle -> (3, 3) rotation (float64)."""
     theta = float(np.linalg.norm(r))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = r / theta
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+    return np.eye(3) if theta < 1e-12 else so3.axis_angle_matrix(r / theta, theta)
 
 
 def random_unit(rng: np.random.Generator) -> np.ndarray:
