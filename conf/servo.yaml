@@ -4,7 +4,7 @@
 defaults:
   - app_schema
   - world: tshape
-  - tracker: lk
+  - tracker: lk_anchored
   - matcher: sift
   - controller: paper
   - _self_

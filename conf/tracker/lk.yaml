@@ -1,3 +1,3 @@
-# Pyramidal Lucas–Kanade with a forward–backward check, re-anchored every step to the frame the
-# points were seeded in (no drift; kpservo/vision/trackers/anchored.py).
-name: lk_anchored
+# Frame-to-frame pyramidal LK with a forward-backward check and per-point affine template
+# refinement (kpservo/vision/trackers/lk.py; about 10x slower than the anchored tracker).
+name: lk

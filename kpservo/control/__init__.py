@@ -1,8 +1,6 @@
 """Decoupled PD control in configuration space (pure JAX; paper Section II-B)."""
 
 from kpservo.control.pd import (
-    DEFAULT_KD,
-    DEFAULT_KP,
     PDController,
     PDInfo,
     PDState,
@@ -11,10 +9,12 @@ from kpservo.control.pd import (
     pd_restart,
     pd_step,
 )
+from kpservo.control.settings import AXIS_SERVO, PIXEL_SERVO, PDSettings
 
 __all__ = [
-    "DEFAULT_KD",
-    "DEFAULT_KP",
+    "AXIS_SERVO",
+    "PIXEL_SERVO",
+    "PDSettings",
     "PDController",
     "PDInfo",
     "PDState",

@@ -20,19 +20,15 @@ masked input map ``M`` (6, 6) has identity on inactive diagonal entries (see
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import jax.numpy as jnp
-import numpy as np
 
 from kpservo._struct import pytree_dataclass, static_field
+from kpservo.control.settings import PDSettings
 
-DEFAULT_KP = 0.2  # paper Section III-A
-DEFAULT_KD = 0.3
-DEFAULT_DERIVATIVE_ALPHA = 0.3
-DEFAULT_TOL_T_M = 5e-3
-DEFAULT_TOL_R_RAD = float(np.deg2rad(1.0))
-DEFAULT_HOLD_STEPS = 5
+_DEFAULTS = PDSettings()  # the one home of the controller's defaults (control.settings)
 
 Saturation = Literal["clip", "scale"]
 
@@ -129,14 +125,14 @@ def make_pd_controller(
     *,
     mask: jnp.ndarray | None = None,
     d_t: int | None = None,
-    kp=DEFAULT_KP,
-    kd=DEFAULT_KD,
-    derivative_alpha: float = DEFAULT_DERIVATIVE_ALPHA,
+    kp=_DEFAULTS.kp,
+    kd=_DEFAULTS.kd,
+    derivative_alpha: float = _DEFAULTS.derivative_alpha,
     u_max=jnp.inf,
     saturation: Saturation = "clip",
-    tol_t: float = DEFAULT_TOL_T_M,
-    tol_r: float = DEFAULT_TOL_R_RAD,
-    hold_steps: int = DEFAULT_HOLD_STEPS,
+    tol_t: float = _DEFAULTS.tol_t_m,
+    tol_r: float = math.radians(_DEFAULTS.tol_r_deg),
+    hold_steps: int = _DEFAULTS.hold_steps,
     run_forever: bool = False,
 ) -> PDController:
     """Build controller parameters (outside jit, or under vmap with a (6, 6) M and a mask).
