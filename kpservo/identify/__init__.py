@@ -1,9 +1,12 @@
 """Configuration-space identification and input-map fitting (pure JAX; paper Section II-A)."""
 
 from kpservo.identify.configspace import (
+    CONFIG_DIM,
     DEFAULT_NOISE_FLOOR_R_RAD,
     DEFAULT_NOISE_FLOOR_T_M,
     DEFAULT_RATIO_THRESHOLD,
+    ROT_SLOTS,
+    TRANS_SLOTS,
     ConfigSpace,
     discover_config_space,
 )
@@ -17,9 +20,12 @@ from kpservo.identify.inputmap import (
 )
 
 __all__ = [
+    "CONFIG_DIM",
     "DEFAULT_NOISE_FLOOR_R_RAD",
     "DEFAULT_NOISE_FLOOR_T_M",
     "DEFAULT_RATIO_THRESHOLD",
+    "ROT_SLOTS",
+    "TRANS_SLOTS",
     "ConfigSpace",
     "InputMapFit",
     "analytic_input_map",

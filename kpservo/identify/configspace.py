@@ -43,6 +43,12 @@ DEFAULT_NOISE_FLOOR_R_RAD = 1e-2  # 0.57°
 # The paper's rank threshold: σ_d / σ_{d+1} ≥ 10 (Section III-B).
 DEFAULT_RATIO_THRESHOLD = 10.0
 
+# Slots of the fixed-shape configuration q = [q_t; q_r] (6,): the three translation
+# coordinates first, then the three rotation coordinates (inactive entries 0).
+CONFIG_DIM = 6
+TRANS_SLOTS = slice(0, 3)
+ROT_SLOTS = slice(3, 6)
+
 TranslationOrigin = Literal["pivot", "raw"]
 PivotCriterion = Literal["increment", "displacement"]
 
@@ -120,11 +126,11 @@ class ConfigSpace:
         q: (6,) [q_t (m); q_r (rad)] (inactive entries ignored) -> Pose(R, t) such that
         ``to_config(*to_pose(q)) == q`` on the active entries.
         """
-        assert q.shape == (6,), q.shape
+        assert q.shape == (CONFIG_DIM,), q.shape
         q = jnp.where(self.mask, q, 0.0)
-        r = self.origin_r + self.axes_r @ q[3:]
+        r = self.origin_r + self.axes_r @ q[ROT_SLOTS]
         R = so3.exp(r)
-        tau = self.origin_t + self.axes_t @ q[:3]
+        tau = self.origin_t + self.axes_t @ q[TRANS_SLOTS]
         return Pose(R, tau - (R @ self.pivot - self.pivot))
 
     # ---- concrete view (outside jit only) ----------------------------------------------

@@ -10,11 +10,11 @@ Plain values, never config objects, reach jitted code.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import field
 
 from omegaconf import MISSING  # noqa: F401  (re-exported for apps)
 
+from kpservo.confcheck import check_finite, unknown_keys
 from kpservo.pipeline.estimate import PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
 from kpservo.pipeline.servo import ControllerConfig, ServoConfig
@@ -151,10 +151,10 @@ def build(cfg) -> dict:
 
     c: AppConf = OmegaConf.to_object(cfg)
     # Hydra refuses a typo'd key, but a "+key=value" override adds one that nothing reads.
-    unknown = _unknown_keys(cfg, c)
+    unknown = unknown_keys(cfg, c)
     if unknown:
         raise ValueError(f"unknown config keys {unknown} (see AppConf for the fields)")
-    _check_finite(c)
+    check_finite(c)
     if c.identify.steps < 3:
         raise ValueError(f"identify.steps must be >= 3 (identification needs 3 commands), "
                          f"got {c.identify.steps}")  # fmt: skip
@@ -186,28 +186,3 @@ def build(cfg) -> dict:
     explore = ExploreConfig(steps=c.identify.steps, dt_s=world.dt_s)
     return {"app": c, "world": world, "ident": ident, "servo": servo, "explore": explore,
             "scene": SceneConfig()}  # fmt: skip
-
-
-def _unknown_keys(node, obj, where: str = "") -> list[str]:
-    """Dotted keys of the OmegaConf ``node`` that are no field of its dataclass ``obj``."""
-    names = {f.name for f in dataclasses.fields(obj)}
-    out = []
-    for key in node.keys():
-        if key not in names:
-            out.append(f"{where}{key}")
-        elif dataclasses.is_dataclass(getattr(obj, key)):
-            out += _unknown_keys(node[key], getattr(obj, key), f"{where}{key}.")
-    return out
-
-
-def _check_finite(obj, where: str = "") -> None:
-    """Refuse NaN and ±inf in every float field (and float list) of a config dataclass: the
-    frozen configs' range checks compare, and a NaN passes every ``x < 0`` test."""
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            _check_finite(value, f"{where}{f.name}.")
-            continue
-        values = value if isinstance(value, list | tuple) else [value]
-        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
-            raise ValueError(f"{where}{f.name}={value}: must be a finite number")
