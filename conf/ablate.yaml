@@ -1,6 +1,6 @@
 # experiments/ablate.py: sweeps over the batch engine. Schema (every field typed and
-# commented): AblateConf in kpservo/batch/ablation.py; unknown keys and wrong types fail at
-# start-up. Pick an ablation: python experiments/ablate.py ablation=paper
+# commented): AblateConf in kpservo/batch/ablation/config.py; unknown keys and wrong types
+# fail at start-up. Pick an ablation: python experiments/ablate.py ablation=paper
 defaults:
   - ablate_schema
   - ablation: smoke

@@ -11,7 +11,8 @@ over processes (conf/hydra/launcher/local.yaml: joblib) or a cluster (slurm.yaml
 Each job writes results.csv (a row per world) and summary.json (a row per cell) into its run
 directory; when the run or sweep ends, ``kpservo.batch.ablation.aggregate`` writes summary.csv,
 summary.md and the PNG plots into the run / sweep directory. Schema: AblateConf in
-kpservo/batch/ablation.py (typos and wrong types fail at start-up).
+kpservo/batch/ablation/config.py (typos and wrong types fail at start-up). Tracker profiles
+are read from ``profile_dir`` (default: this app's conf/profile).
 """
 
 from __future__ import annotations
@@ -32,9 +33,21 @@ ablation.register_configs()
 log = logging.getLogger("kpservo.ablate")
 
 
+def _profile_dir(conf: ablation.AblateConf) -> str:
+    """``profile_dir`` as given, else the profile/ folder of this app's config directory
+    (Hydra's primary config source, ``config_path`` below)."""
+    if conf.profile_dir is not None:
+        return conf.profile_dir
+    for src in HydraConfig.get().runtime.config_sources:
+        if src.provider == "main" and src.schema == "file":
+            return str(Path(src.path) / "profile")
+    raise ValueError("no file config source to find the tracker profiles in: set profile_dir=")
+
+
 @hydra.main(version_base=None, config_path="../conf", config_name="ablate")
 def main(cfg: DictConfig) -> float:
     conf = ablation.load_conf(cfg)
+    conf.profile_dir = _profile_dir(conf)
     ablation.enable_compilation_cache(conf.jax_cache_dir)
     out = Path(HydraConfig.get().runtime.output_dir)
     cells = ablation.expand_cells(conf)

@@ -50,7 +50,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from kpservo.batch.rollout import EngineConfig, make_engine, make_params  # noqa: E402
+from kpservo.batch import EngineConfig, make_engine, make_params  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -372,7 +372,7 @@ class EngineBench:
             _, k_o, k_r = jax.random.split(c.key, 3)
             T_now = world.body_pose_cam(c.world)
             P_k, valid_k, _ = eng.observer(k_o, p.profile, T_now, ident.body_points, c.obs)
-            res = eng._ransac(k_r, ident.P0, P_k, ident.valid0 & valid_k, p.threshold)
+            res = eng.kernels.ransac(k_r, ident.P0, P_k, ident.valid0 & valid_k, p.threshold)
             q = ident.space.to_config(res.pose.R, res.pose.t)
             from kpservo.control import pd_step
 

@@ -8,7 +8,7 @@ success = dims found and the TRUE final error ≤ 5 mm and ≤ 1°.
 - Pixel level: ``kpservo.pipeline.tshape_run.run_tshape`` on seeds 0..S-1 (rendered RGB-D,
   anchored LK, SIFT goal/start matching; ~1-3 min a seed here). Rows are cached in a JSON-lines
   file, so an interrupted run resumes and the keypoint stage can rerun alone.
-- Keypoint level: ``kpservo.batch.rollout.Engine`` with a calibrated tracker profile
+- Keypoint level: ``kpservo.batch.Engine`` with a calibrated tracker profile
   (conf/profile/<name>.yaml) over many worlds, (a) drawn from the same distribution of plane
   orientations and (b) with the plane fixed to each pixel seed's orientation ("same worlds":
   the plane angles are static in EngineConfig.world, so (b) compiles one engine per seed and
@@ -130,7 +130,7 @@ def run_pixel(seeds: list[int], cache: Path) -> list[dict]:
 def engine_config(world_overrides: dict | None = None, *, num_keypoints: int, num_hypotheses: int):
     """The engine set up like the pixel pipeline (reference at q = 0, start/goal within ±0.6 of
     the ranges, T = 120, ≤ 300 steps, 5 mm / 1° success tolerances)."""
-    from kpservo.batch.rollout import EngineConfig
+    from kpservo.batch import EngineConfig
     from kpservo.sim.tshape import TShapeConfig
 
     world = TShapeConfig(**WORLD_KW, **(world_overrides or {}))
@@ -145,7 +145,7 @@ def keypoint_rates(cfg, profile, worlds: int, seed: int) -> dict:
     import jax
 
     from kpservo.batch.ablation import success_mask
-    from kpservo.batch.rollout import make_engine, make_params
+    from kpservo.batch import make_engine, make_params
 
     engine = make_engine(cfg, devices=1)
     keys = jax.random.split(jax.random.key(seed), worlds)

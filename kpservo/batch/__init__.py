@@ -1,19 +1,25 @@
 """Batched closed loops on MJX: vmapped identification and servo rollouts, sharded over devices.
 
-See ``kpservo.batch.rollout``: ``make_engine(EngineConfig(...)) -> Engine`` with ``identify``,
-``servo``, ``run`` (and ``identify_oracle``, ``servo_init``/``advance``/``finish`` for the
-benchmark path); ``make_params`` builds the traced ``SweepParams``.
+- ``kpservo.batch.types``: ``EngineConfig`` (static), ``SweepParams`` / ``make_params``
+  (traced), the per-world results ``IdentResult``, ``ServoProblem``, ``ServoCarry``,
+  ``ServoMetrics`` and ``metrics_dict``;
+- ``kpservo.batch.kernels``: one world's rollouts (``WorldKernels``: identify, servo_init,
+  servo_step, advance, finish), pure and vmappable;
+- ``kpservo.batch.engine``: ``make_engine(EngineConfig(...)) -> Engine`` with ``identify``,
+  ``servo``, ``run`` (and ``identify_oracle``, ``servo_init``/``advance``/``finish`` for the
+  benchmark path): the kernels vmapped, jitted and sharded;
+- ``kpservo.batch.ablation``: sweeps over the engine (Hydra app ``experiments/ablate.py``).
 """
 
-from kpservo.batch.rollout import (
-    Engine,
+from kpservo.batch.engine import Engine, make_engine
+from kpservo.batch.kernels import WorldKernels
+from kpservo.batch.types import (
     EngineConfig,
     IdentResult,
     ServoCarry,
     ServoMetrics,
     ServoProblem,
     SweepParams,
-    make_engine,
     make_params,
     metrics_dict,
 )
@@ -26,6 +32,7 @@ __all__ = [
     "ServoMetrics",
     "ServoProblem",
     "SweepParams",
+    "WorldKernels",
     "make_engine",
     "make_params",
     "metrics_dict",

@@ -20,6 +20,7 @@ from kpservo.sim.observe import TrackerProfile
 
 ROOT = Path(__file__).resolve().parents[2]
 CONF = ROOT / "conf"
+PROFILES = CONF / "profile"
 
 
 def compose(overrides=(), hydra_node=False):
@@ -62,7 +63,7 @@ def test_ablation_configs_compose_and_paper_is_paper_scale():
     assert len({c["gains"] for c in cells}) == 3
     assert p.worlds == 256
     for name in profiles + ["lk"]:
-        ablation.load_profile(name)  # every profile the sweep names exists and loads
+        ablation.load_profile(name, PROFILES)  # every profile the sweep names exists and loads
     for f in sorted((CONF / "ablation").glob("*.yaml")):
         ablation.expand_cells(to_conf(compose([f"ablation={f.stem}"])))
 
@@ -104,16 +105,16 @@ def test_static_axes_reach_the_engine_config():
 
 
 def test_cell_profile_scales_and_overrides():
-    base, _ = ablation.load_profile("sift")
+    base, _ = ablation.load_profile("sift", PROFILES)
     cell = dataclasses.asdict(ablation.CellConf(profile="sift", pixel_noise_scale=4.0))
-    p = ablation.cell_profile(cell)
+    p = ablation.cell_profile(cell, profile_dir=PROFILES)
     assert p.pixel_sigma_px == pytest.approx(4.0 * base.pixel_sigma_px)
     assert p.outlier_rate == base.outlier_rate and p.dropout_rate == base.dropout_rate
     cell.update(pixel_sigma_px=2.0, outlier_rate=0.3, depth_sigma_rel=0.01)
-    p = ablation.cell_profile(cell)
+    p = ablation.cell_profile(cell, profile_dir=PROFILES)
     assert (p.pixel_sigma_px, p.outlier_rate, p.depth_sigma_rel) == (2.0, 0.3, 0.01)
     with pytest.raises(ValueError, match="outlier_rate"):
-        ablation.cell_profile(dict(cell, outlier_rate=1.5))
+        ablation.cell_profile(dict(cell, outlier_rate=1.5), profile_dir=PROFILES)
 
 
 def test_profiles_on_disk_are_complete_and_load(tmp_path):
@@ -126,14 +127,19 @@ def test_profiles_on_disk_are_complete_and_load(tmp_path):
         data = yaml.safe_load(f.read_text())
         assert set(data) == names, f
         assert f.read_text().startswith("# "), "profiles carry their measurement header"
-        prof, _ = ablation.load_profile(f.stem)
+        prof, _ = ablation.load_profile(f.stem, PROFILES)
         assert 0 <= prof.outlier_rate < 1 and prof.pixel_sigma_px > 0
     bad = tmp_path / "bad.yaml"
     bad.write_text("pixel_sigma_px: 1.0\npixel_sigma: 2.0\n")
     with pytest.raises(ValueError, match="unknown TrackerProfile fields"):
         ablation.load_profile(str(bad))
     with pytest.raises(ValueError, match="no file"):
-        ablation.load_profile("no_such_tracker")
+        ablation.load_profile("no_such_tracker", PROFILES)
+    # The profile directory is explicit (an installed package has no conf/ beside it).
+    with pytest.raises(ValueError, match="profile directory"):
+        ablation.load_profile("sift")
+    with pytest.raises(ValueError, match=f"profile directory {tmp_path / 'nowhere'} does not"):
+        ablation.load_profile("sift", tmp_path / "nowhere")
 
 
 def _fake_sweep(tmp_path: Path) -> Path:

@@ -1,4 +1,4 @@
-"""Batched identification + servo rollouts on MJX (kpservo.batch.rollout).
+"""Batched identification + servo rollouts on MJX (kpservo.batch: types, kernels, engine).
 
 One small engine is compiled once per module (``run`` is a single program) and every test that
 varies noise or gains reuses it: SweepParams are traced, so no test recompiles.
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kpservo.batch.rollout import EngineConfig, make_engine, make_params
+from kpservo.batch import EngineConfig, make_engine, make_params
 
 B = 16
 CONFIG = EngineConfig(num_keypoints=48, num_hypotheses=32, ident_steps=80, servo_steps=100)
@@ -131,7 +131,7 @@ def test_gains_are_traced_and_matter(engine, keys, low_run):
 def test_rollouts_are_key_reuse_clean(engine, keys):
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,)), make_params(**LOW))
     with jax.debug_key_reuse(True):
-        jax.make_jaxpr(jax.vmap(engine._run_one))(keys[:4], params)
+        jax.make_jaxpr(jax.vmap(engine.kernels.run))(keys[:4], params)
 
         # The check is live: a kernel that reuses a key is caught.
         def reuse(k):

@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent(
     import json
     import jax
     import numpy as np
-    from kpservo.batch.rollout import EngineConfig, make_engine, make_params
+    from kpservo.batch import EngineConfig, make_engine, make_params
 
     assert len(jax.devices()) == 4, jax.devices()
     cfg = EngineConfig(num_keypoints=32, num_hypotheses=16, ident_steps=60, servo_steps=60)

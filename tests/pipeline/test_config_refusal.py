@@ -209,7 +209,7 @@ def ablate_startup(overrides: list[str]):
     conf = ablation.load_conf(compose("ablate", overrides))
     cells = ablation.expand_cells(conf)
     cfg = ablation.engine_config(conf, cells[0])
-    profiles = [ablation.cell_profile(c) for c in cells]
+    profiles = [ablation.cell_profile(c, profile_dir=CONF / "profile") for c in cells]
     return conf, cfg, profiles
 
 
@@ -466,7 +466,7 @@ def test_rvr_run_refuses_impossible_safety_limits(rvr_run, monkeypatch, argv, va
 
 
 def frozen_configs() -> dict[str, type]:
-    from kpservo.batch.rollout import EngineConfig
+    from kpservo.batch import EngineConfig
     from kpservo.pipeline.estimate import PoseEstimatorConfig
     from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
     from kpservo.pipeline.rvr import AxisServoConfig, ExcitationConfig, TrackingConfig
