@@ -3,7 +3,7 @@
 Renders T-shape excitation sequences with ground truth (TShapeWorld, the pipeline's world:
 fovy 35°, slides ±8 cm, hinge ±120°, 2 % i.i.d. depth noise; plane orientation drawn per seed),
 runs every method on them and scores each report against the true projection of its body point
-(kpservo.batch.calibrate). Writes conf/profile/<name>.yaml (TrackerProfile fields with a
+(kpservo.pipeline.profiles). Writes conf/profile/<name>.yaml (TrackerProfile fields with a
 comment header: command, date, sample counts) and results/tracker_profiles.json.
 
     python scripts/calibrate_profiles.py                      # all methods, a few minutes here
@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from kpservo.batch import calibrate  # noqa: E402
+from kpservo.pipeline import profiles  # noqa: E402
 
 METHODS = ("lk", "lk_anchored", "sift", "xfeat", "xfeat_rotref")
 
@@ -39,25 +39,25 @@ def make_probe(name: str, args):
     if name == "lk":
         from kpservo.vision.trackers import LKTracker
 
-        return calibrate.TrackerProbe(name, LKTracker(), args.spacing)
+        return profiles.TrackerProbe(name, LKTracker(), args.spacing)
     if name == "lk_anchored":
         from kpservo.vision.trackers.anchored import AnchoredLKTracker
 
-        return calibrate.TrackerProbe(name, AnchoredLKTracker(), args.spacing)
+        return profiles.TrackerProbe(name, AnchoredLKTracker(), args.spacing)
     if name == "sift":
         from kpservo.vision.matchers import make_matcher
 
-        return calibrate.MatcherProbe(name, make_matcher("sift"), args.matcher_stride)
+        return profiles.MatcherProbe(name, make_matcher("sift"), args.matcher_stride)
     if name == "xfeat":
         from kpservo.vision.matchers import make_matcher
 
-        return calibrate.MatcherProbe(name, make_matcher("xfeat"), args.xfeat_stride)
+        return profiles.MatcherProbe(name, make_matcher("xfeat"), args.xfeat_stride)
     if name == "xfeat_rotref":
         from kpservo.vision.matchers import make_matcher
         from kpservo.vision.rotref import RotRefMatcher
 
         rr = RotRefMatcher(make_matcher("xfeat"), num_refs=12)
-        return calibrate.RotRefProbe(name, rr, args.xfeat_stride)
+        return profiles.RotRefProbe(name, rr, args.xfeat_stride)
     raise ValueError(f"unknown method {name!r}; use some of {METHODS}")
 
 
@@ -97,7 +97,7 @@ def main() -> None:
             commands = explore(seed, world.joint_range, np.zeros(3),
                                ExploreConfig(steps=args.frames, dt_s=cfg.dt_s))  # fmt: skip
             probes = [_Timed(make_probe(m, args), timing) for m in methods]
-            recs = calibrate.record_sequence(
+            recs = profiles.record_profile_sequence(
                 world, commands, probes, rng=np.random.default_rng([seed, 0xCA1])
             )
         for m, r in recs.items():
@@ -126,7 +126,7 @@ def main() -> None:
     args.conf_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for m in methods:
-        est = calibrate.estimate_profile(records[m], outlier_px=args.outlier_px)
+        est = profiles.estimate_profile(records[m], outlier_px=args.outlier_px)
         st = est.stats
         header = [
             f'Tracker profile "{m}", measured (not guessed) against rendered ground truth.',
@@ -143,7 +143,7 @@ def main() -> None:
             f"{st['per_frame']['num_bursts']} (mean {st['per_frame']['mean_burst_frames']:.1f} "
             "scored frames)",
         ]
-        (args.conf_dir / f"{m}.yaml").write_text(calibrate.profile_yaml(m, est, header))
+        (args.conf_dir / f"{m}.yaml").write_text(profiles.profile_yaml(m, est, header))
         summary["profiles"][m] = {"profile": est.profile_fields(), "stats": st,
                                   "seconds": timing[m]}  # fmt: skip
         p = est.profile_fields()

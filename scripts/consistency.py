@@ -144,14 +144,14 @@ def engine_config(world_overrides: dict | None = None, *, num_keypoints: int, nu
 def keypoint_rates(cfg, profile, worlds: int, seed: int) -> dict:
     import jax
 
-    from kpservo.batch.ablation import success_mask
     from kpservo.batch import make_engine, make_params
+    from kpservo.batch.ablation import success_mask
 
     engine = make_engine(cfg, devices=1)
     keys = jax.random.split(jax.random.key(seed), worlds)
     t0 = time.perf_counter()
     m = engine.run(keys, make_params(profile=profile))
-    ok = success_mask(m, cfg)
+    ok = success_mask(m)
     return {
         "n": worlds,
         "dims_correct": int(np.sum(m["dims_correct"])),
@@ -230,7 +230,7 @@ def main() -> None:
     from kpservo.batch.ablation import enable_compilation_cache, load_profile
 
     enable_compilation_cache()
-    profile, profile_path = load_profile(args.profile)
+    profile, profile_path = load_profile(args.profile, ROOT / "conf" / "profile")
     cfg = engine_config(num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses)
     drawn = keypoint_rates(cfg, profile, args.worlds, args.key)
     same = []

@@ -25,16 +25,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from kpservo.batch.kernels import WorldKernels
-from kpservo.batch.types import (
-    EngineConfig,
-    IdentResult,
-    ServoCarry,
-    ServoMetrics,
-    ServoProblem,
-    SweepParams,
-    make_params,
-    metrics_dict,
-)
+from kpservo.batch.params import EngineConfig, SweepParams, make_params
+from kpservo.batch.state import IdentResult, ServoCarry, ServoMetrics, ServoProblem, metrics_dict
 
 WORLD_AXIS = "worlds"
 

@@ -37,23 +37,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from kpservo.batch.types import (
-    EngineConfig,
-    IdentResult,
-    ServoCarry,
-    ServoMetrics,
-    ServoProblem,
-    SweepParams,
-)
+from kpservo.batch.params import EngineConfig, SweepParams
+from kpservo.batch.state import IdentResult, ServoCarry, ServoMetrics, ServoProblem
 from kpservo.control import make_pd_controller, pd_init, pd_step
 from kpservo.geometry import Pose, so3
 from kpservo.geometry.ransac import ransac_kabsch
-from kpservo.identify import (
-    CONFIG_DIM,
-    ConfigSpace,
-    discover_config_space,
-    fit_input_map_masked,
-)
+from kpservo.identify import CONFIG_DIM, ConfigSpace, discover_config_space, fit_input_map_masked
 from kpservo.sim import observe
 from kpservo.sim.explore import ExploreConfig, explore_jax
 from kpservo.sim.mjx_world import MJXState, MJXWorld

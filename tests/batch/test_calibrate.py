@@ -1,4 +1,4 @@
-"""Tracker-profile measurement (kpservo.batch.calibrate): geometry, estimators on synthetic
+"""Tracker-profile measurement (kpservo.pipeline.profiles): geometry, estimators on synthetic
 reports with known parameters, and one tiny rendered sequence through real trackers."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from kpservo.batch import calibrate
 from kpservo.batch.ablation import load_profile
+from kpservo.pipeline import profiles
 from kpservo.sim.tshape import TShapeConfig, camera_pose_in_plane, sample_top_face
 
 CFG = TShapeConfig(fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
@@ -32,9 +32,9 @@ def _pose(seed=0):
 def test_backprojection_inverts_projection_on_the_top_face():
     R, t = _pose()
     P = sample_top_face(CFG, 200, seed=3)
-    uv, z = calibrate.project_body(P, R, t, K)
+    uv, z = profiles.project_body(P, R, t, K)
     assert np.all(z > 0)
-    P_back, on = calibrate.backproject_to_top_face(uv, R, t, K, CFG.thickness_m, CFG.bar_size_m,
+    P_back, on = profiles.backproject_to_top_face(uv, R, t, K, CFG.thickness_m, CFG.bar_size_m,
                                                    CFG.stem_size_m)  # fmt: skip
     assert np.all(on)
     np.testing.assert_allclose(P_back, P, atol=1e-9)
@@ -44,8 +44,8 @@ def test_backprojection_flags_pixels_off_the_t():
     R, t = _pose(1)
     # In the notch beside the stem (outside the outline) and far outside the body.
     off = np.array([[0.08, -0.12, CFG.thickness_m], [0.4, 0.4, CFG.thickness_m]])
-    uv, _ = calibrate.project_body(off, R, t, K)
-    _, on = calibrate.backproject_to_top_face(uv, R, t, K, CFG.thickness_m, CFG.bar_size_m,
+    uv, _ = profiles.project_body(off, R, t, K)
+    _, on = profiles.backproject_to_top_face(uv, R, t, K, CFG.thickness_m, CFG.bar_size_m,
                                               CFG.stem_size_m)  # fmt: skip
     assert not np.any(on)
 
@@ -70,13 +70,13 @@ def _synthetic(rng, F=80, N=300, sigma=0.7, out_rate=0.08, r_max=40.0, drop=0.04
         jump = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
         uv[k] = uv_true[k] + np.where(is_out[:, None], jump, noise)
     rel = depth * rng.standard_normal((F, N))
-    return calibrate.SequenceRecord(uv, uv_true, rep, np.ones((F, N), bool), rel, stride)
+    return profiles.SequenceRecord(uv, uv_true, rep, np.ones((F, N), bool), rel, stride)
 
 
 def test_estimate_profile_recovers_the_parameters_it_was_drawn_with():
     rng = np.random.default_rng(0)
     recs = [_synthetic(rng) for _ in range(3)]
-    est = calibrate.estimate_profile(recs, outlier_px=3.0)
+    est = profiles.estimate_profile(recs, outlier_px=3.0)
     assert est.pixel_sigma_px == pytest.approx(0.7, rel=0.04)
     assert est.outlier_rate == pytest.approx(0.08, abs=0.006)
     assert est.outlier_radius_px == pytest.approx(40.0, rel=0.06)
@@ -94,11 +94,11 @@ def test_burst_statistics_counts_runs_exactly():
     # One point: reported at frame 0 (implicit), then . X . X X X . X X  (X = missing).
     miss = np.array([0, 1, 0, 1, 1, 1, 0, 1, 1], bool)
     F = len(miss)
-    rec = calibrate.SequenceRecord(
+    rec = profiles.SequenceRecord(
         np.zeros((F, 1, 2)), np.zeros((F, 1, 2)), ~miss[:, None], np.ones((F, 1), bool),
         np.zeros((F, 1)),
     )  # fmt: skip
-    b = calibrate.burst_statistics([rec])
+    b = profiles.burst_statistics([rec])
     assert b["num_isolated_gaps"] == 1
     assert b["num_bursts"] == 2 and b["num_bursts_ended"] == 1
     # Informative transitions: the ended run of 3 gives 2 (one stay, one end); the censored run
@@ -116,16 +116,16 @@ def test_lost_for_good_gives_an_absorbing_burst_and_strides_convert_rates():
     rep = np.ones((F, N), bool)
     rep[10:, :5] = False  # five points lost at frame 10, never back (plain LK)
     uv = np.zeros((F, N, 2)) + 0.1
-    rec = calibrate.SequenceRecord(uv, np.zeros((F, N, 2)), rep, np.ones((F, N), bool),
+    rec = profiles.SequenceRecord(uv, np.zeros((F, N, 2)), rep, np.ones((F, N), bool),
                                    np.zeros((F, N)), stride=1)  # fmt: skip
-    est = calibrate.estimate_profile([rec])
+    est = profiles.estimate_profile([rec])
     assert est.burst_end_rate < 1e-3  # lost points never come back
     # Five of 20 points lost once over 10 chances each: s ≈ 5 / (20 · 10) (MLE of the chain).
     assert est.burst_start_rate == pytest.approx(5 / (5 * 10 + 15 * 49), rel=0.05)
     assert est.dropout_rate < 1e-3
-    est3 = calibrate.estimate_profile(
+    est3 = profiles.estimate_profile(
         [
-            calibrate.SequenceRecord(
+            profiles.SequenceRecord(
                 rec.uv, rec.uv_true, rec.reported, rec.in_view, rec.depth_rel_error, stride=3
             )
         ]
@@ -136,19 +136,19 @@ def test_lost_for_good_gives_an_absorbing_burst_and_strides_convert_rates():
 def test_integer_reports_are_detected_as_quantised():
     rng = np.random.default_rng(1)
     rec = _synthetic(rng, F=10, N=50, out_rate=0.0)
-    q = calibrate.SequenceRecord(np.round(rec.uv), rec.uv_true, rec.reported, rec.in_view,
+    q = profiles.SequenceRecord(np.round(rec.uv), rec.uv_true, rec.reported, rec.in_view,
                                  rec.depth_rel_error)  # fmt: skip
-    assert calibrate.estimate_profile([q]).quantise
+    assert profiles.estimate_profile([q]).quantise
     # Rounding adds uniform noise of variance 1/12 per coordinate.
-    est = calibrate.estimate_profile([q])
+    est = profiles.estimate_profile([q])
     assert est.pixel_sigma_px == pytest.approx(math.sqrt(0.49 + 1 / 12), rel=0.1)
 
 
 def test_profile_yaml_round_trips_through_load_profile(tmp_path):
     rng = np.random.default_rng(2)
-    est = calibrate.estimate_profile([_synthetic(rng, F=20, N=100)])
+    est = profiles.estimate_profile([_synthetic(rng, F=20, N=100)])
     path = tmp_path / "synthetic.yaml"
-    path.write_text(calibrate.profile_yaml("synthetic", est, ["a header", "command: x"]))
+    path.write_text(profiles.profile_yaml("synthetic", est, ["a header", "command: x"]))
     assert path.read_text().startswith("# a header\n")
     prof, p = load_profile(str(path))
     assert p == path
@@ -158,11 +158,11 @@ def test_profile_yaml_round_trips_through_load_profile(tmp_path):
 
 def test_bad_input_fails_clearly():
     with pytest.raises(ValueError, match="at least one"):
-        calibrate.estimate_profile([])
+        profiles.estimate_profile([])
     with pytest.raises(ValueError, match="uv_true"):
-        calibrate.SequenceRecord(np.zeros((2, 3, 2)), np.zeros((2, 4, 2)), np.ones((2, 3), bool),
+        profiles.SequenceRecord(np.zeros((2, 3, 2)), np.zeros((2, 4, 2)), np.ones((2, 3), bool),
                                  np.ones((2, 3), bool), np.zeros((2, 3)))  # fmt: skip
-    rec = calibrate.SequenceRecord(
+    rec = profiles.SequenceRecord(
         np.zeros((2, 3, 2)),
         np.zeros((2, 3, 2)),
         np.zeros((2, 3), bool),
@@ -170,7 +170,7 @@ def test_bad_input_fails_clearly():
         np.zeros((2, 3)),
     )
     with pytest.raises(ValueError, match="no reports"):
-        calibrate.estimate_profile([rec])
+        profiles.estimate_profile([rec])
 
 
 def test_rendered_sequence_through_real_trackers_and_sift():
@@ -184,15 +184,15 @@ def test_rendered_sequence_through_real_trackers_and_sift():
     cfg = TShapeConfig(seed=5, fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
     with TShapeWorld(cfg) as world:
         u = explore(5, world.joint_range, np.zeros(3), ExploreConfig(steps=6, dt_s=cfg.dt_s))
-        probes = [calibrate.TrackerProbe("lk_anchored", AnchoredLKTracker(), spacing_px=8),
-                  calibrate.MatcherProbe("sift", make_matcher("sift"), stride=3)]  # fmt: skip
-        recs = calibrate.record_sequence(world, u, probes, rng=np.random.default_rng(0))
+        probes = [profiles.TrackerProbe("lk_anchored", AnchoredLKTracker(), spacing_px=8),
+                  profiles.MatcherProbe("sift", make_matcher("sift"), stride=3)]  # fmt: skip
+        recs = profiles.record_profile_sequence(world, u, probes, rng=np.random.default_rng(0))
     lk, sift = recs["lk_anchored"], recs["sift"]
     assert lk.reported.shape[0] == 6 and sift.reported.shape[0] == 2
     assert lk.reported.shape[1] > 30 and np.all(lk.in_view)
-    est = calibrate.estimate_profile([lk])
+    est = profiles.estimate_profile([lk])
     assert est.pixel_sigma_px < 0.2 and est.outlier_rate < 0.02
     # Depth read through a 5×5 median of 2 % i.i.d. noise: about 2 % / 5 · 1.2 (median).
     assert 0.002 < est.depth_sigma_rel < 0.01
-    es = calibrate.estimate_profile([sift])
+    es = profiles.estimate_profile([sift])
     assert es.pixel_sigma_px < 1.0 and es.outlier_rate < 0.3

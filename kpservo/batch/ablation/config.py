@@ -173,7 +173,7 @@ def expand_cells(conf: AblateConf) -> list[dict[str, Any]]:
 
 def engine_config(conf: AblateConf, cell: dict[str, Any] | None = None):
     """EngineConfig of a job (the static axes of ``cell`` override ``conf.engine``)."""
-    from kpservo.batch.types import EngineConfig
+    from kpservo.batch.params import EngineConfig
     from kpservo.sim.tshape import TShapeConfig
 
     cell = cell if cell is not None else dataclasses.asdict(conf.cell)

@@ -1,4 +1,4 @@
-"""Tracker profiles measured against ground truth (issue 7, item 2).
+"""Tracker profiles (conf/profile/<name>.yaml) measured against ground truth at pixel level.
 
 The keypoint-level observation model (``kpservo.sim.observe.TrackerProfile``) is only as good
 as its parameters. Here the real trackers and matchers run on rendered T-shape sequences whose
@@ -34,7 +34,10 @@ From the errors (``estimate_profile``):
 Rates are per scored frame; a method scored every ``stride`` control steps has its burst rates
 converted to per step to first order (mean burst length × stride, start rate / stride).
 
-NumPy + OpenCV (and the trackers/matchers under test); no JAX.
+NumPy + OpenCV (and the trackers/matchers under test), no JAX code. ``record_profile_sequence``
+records one rendered sequence for every probe; ``estimate_profile`` turns the records into
+TrackerProfile fields; ``profile_yaml`` writes them (read back by
+``kpservo.batch.ablation.load_profile``).
 """
 
 from __future__ import annotations
@@ -402,17 +405,6 @@ def estimate_profile(
 # ---------------------------------------------------------------------------------------------
 
 
-def grid_seeds(gray: np.ndarray, mask: np.ndarray, spacing_px: int, min_eig_rel: float = 1e-3):
-    """(N, 2) float32 grid points inside ``mask`` that are trackable (7×7 structure tensor's
-    smaller eigenvalue above ``min_eig_rel`` × the image's largest: Shi & Tomasi 1994)."""
-    import cv2
-
-    eig = cv2.cornerMinEigenVal(gray, 7)
-    ys, xs = np.mgrid[0 : gray.shape[0] : spacing_px, 0 : gray.shape[1] : spacing_px]
-    keep = mask[ys, xs] & (eig[ys, xs] > min_eig_rel * float(eig.max()))
-    return np.stack([xs[keep], ys[keep]], axis=1).astype(np.float32)
-
-
 class TrackerProbe:
     """A temporal tracker (``reset``/``step``) seeded on a grid inside the top face."""
 
@@ -423,8 +415,10 @@ class TrackerProbe:
         self.stride = 1  # a tracker must see every frame
 
     def start(self, rgb: np.ndarray, face_mask: np.ndarray) -> np.ndarray:
+        from kpservo.pipeline.identification import grid_seeds
         from kpservo.vision.matchers.protocol import to_gray
 
+        # The identification stage's Shi–Tomasi grid, on the same grey image.
         uv0 = grid_seeds(to_gray(rgb), face_mask, self.spacing_px)
         self.tracker.reset(rgb, uv0)
         return uv0
@@ -508,7 +502,7 @@ def face_mask(world, R: np.ndarray, t: np.ndarray, erode_px: int = 0) -> np.ndar
     return mask.astype(bool)
 
 
-def record_sequence(
+def record_profile_sequence(
     world,
     commands: np.ndarray,
     probes: Sequence,
