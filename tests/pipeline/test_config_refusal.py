@@ -16,7 +16,7 @@ work is done. Checked in-process where each entry point validates:
 
 Each table also has accepted controls (the shipped defaults) so that a refusal cannot come from
 a broken fixture. Rows marked xfail (strict) are refusals still missing where this change may not
-edit (scripts/, kpservo/pipeline/servo.py, kpservo/pipeline/rvr.py, kpservo/batch/ablation.py).
+edit (scripts/, kpservo/pipeline/servo.py, kpservo/pipeline/rvr.py, kpservo/batch/ablation/).
 Two subprocesses show that a bad config makes a real process exit non-zero with the message
 before it writes anything.
 """
