@@ -225,3 +225,17 @@ def test_smoke_ablation_runs_and_success_falls_as_noise_rises(tmp_path):
     for v in by_cell.values():
         assert v == first
     assert (tmp_path / "summary.md").is_file() and (tmp_path / "success_vs_noise.png").is_file()
+
+
+def test_app_refuses_a_missing_profile_dir_by_path(tmp_path):
+    """The profile directory is a config value (default: the app's conf/profile); a missing one
+    stops the app before it compiles, naming the path."""
+    missing = tmp_path / "no_profiles"
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "experiments/ablate.py"), f"profile_dir={missing}",
+         f"hydra.run.dir={tmp_path / 'run'}", "aggregate=false"],
+        capture_output=True, text=True, timeout=300, env=dict(os.environ, HYDRA_FULL_ERROR="1"),
+    )  # fmt: skip
+    assert out.returncode != 0
+    assert f"profile directory {missing} does not exist" in out.stderr, out.stderr[-2000:]
+    assert not (tmp_path / "run" / "summary.json").exists()
