@@ -16,7 +16,7 @@ work is done. Checked in-process where each entry point validates:
 
 Each table also has accepted controls (the shipped defaults) so that a refusal cannot come from
 a broken fixture. Rows marked xfail (strict) are refusals still missing where this change may not
-edit (scripts/, kpservo/pipeline/servo.py, kpservo/pipeline/rvr/, kpservo/batch/ablation.py).
+edit (scripts/, kpservo/pipeline/servo.py, kpservo/pipeline/rvr/, kpservo/batch/ablation/).
 Two subprocesses show that a bad config makes a real process exit non-zero with the message
 before it writes anything.
 """
@@ -209,7 +209,7 @@ def ablate_startup(overrides: list[str]):
     conf = ablation.load_conf(compose("ablate", overrides))
     cells = ablation.expand_cells(conf)
     cfg = ablation.engine_config(conf, cells[0])
-    profiles = [ablation.cell_profile(c) for c in cells]
+    profiles = [ablation.cell_profile(c, profile_dir=CONF / "profile") for c in cells]
     return conf, cfg, profiles
 
 
@@ -466,7 +466,7 @@ def test_rvr_run_refuses_impossible_safety_limits(rvr_run, monkeypatch, argv, va
 
 
 def frozen_configs() -> dict[str, type]:
-    from kpservo.batch.rollout import EngineConfig
+    from kpservo.batch import EngineConfig
     from kpservo.pipeline.estimate import PoseEstimatorConfig
     from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
     from kpservo.pipeline.rvr import AxisServoConfig, ExcitationConfig, TrackingConfig
