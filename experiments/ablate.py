@@ -1,4 +1,4 @@
-"""Ablations on the batch engine (issue 7): tracker profile, noise, gains, tilt, N, H.
+"""Ablations on the batch engine: tracker profile, noise, gains, tilt, N, H.
 
     python experiments/ablate.py                                  # ablation=smoke, one job
     python experiments/ablate.py ablation=paper                   # a multirun sweep (joblib)
@@ -24,8 +24,6 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 from kpservo.batch import ablation  # noqa: E402
 

@@ -25,7 +25,7 @@ world is servoed; the work per step does not depend on it (no data-dependent bra
     python scripts/bench_rollouts.py --quick            # a minute or two on a CPU
     python scripts/bench_rollouts.py --max-batch 4096   # the CPU table
     python scripts/bench_rollouts.py                    # GPU: up to B = 16384
-    python scripts/bench_rollouts.py --devices 1,2,4,8  # multi-GPU scaling (issue 8)
+    python scripts/bench_rollouts.py --devices 1,2,4,8  # multi-GPU scaling
 
 Writes results/bench_rollouts.json (``--out``) with the machine.
 """

@@ -1,4 +1,4 @@
-"""Measure the keypoint-level tracker profiles from the real trackers and matchers (issue 7).
+"""Measure the keypoint-level tracker profiles from the real trackers and matchers.
 
 Renders T-shape excitation sequences with ground truth (TShapeWorld, the pipeline's world:
 fovy 35°, slides ±8 cm, hinge ±120°, 2 % i.i.d. depth noise; plane orientation drawn per seed),
@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from kpservo.pipeline import profiles  # noqa: E402
 

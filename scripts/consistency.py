@@ -1,4 +1,4 @@
-"""Consistency of the keypoint-level engine with the pixel-level pipeline (issue 7, item 5).
+"""Consistency of the keypoint-level engine with the pixel-level pipeline.
 
 Both fidelities run the same task on the same kind of world (T-shape, fovy 35°, slides ±8 cm,
 hinge ±120°, plane tilt ≤ 30°, OAK-D-like 2 % i.i.d. depth noise, T = 120 excitation steps,
@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 WORLD_KW = dict(fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
 TOL_T_M = 5e-3  # success: true final translation error, metres

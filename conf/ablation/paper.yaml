@@ -1,5 +1,5 @@
 # @package _global_
-# Paper-scale ablation (issue 7): 4 calibrated tracker profiles x 5 pixel-noise levels x 3 gain
+# Paper-scale ablation: 4 calibrated tracker profiles x 5 pixel-noise levels x 3 gain
 # sets x 256 worlds, at the benchmark's sizes (N = 128 keypoints, H = 128 hypotheses, T = 120,
 # <= 300 servo steps). One job per profile (Hydra multirun over cell.profile; joblib locally,
 # slurm/ray on a cluster); inside a job, noise x gains x worlds = 3840 rollouts run vmapped.

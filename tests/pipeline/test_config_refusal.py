@@ -1,6 +1,6 @@
 """Impossible configs are refused at start-up, with a message naming the field.
 
-Issue 10, item 2 (b): configs with wrong types, unknown keys or impossible values (negative
+Bad configs: configs with wrong types, unknown keys or impossible values (negative
 gains, fewer than 3 keypoints, fps ≤ 0, dt ≤ 0, negative limits, NaN) are refused before any
 work is done. Checked in-process where each entry point validates:
 

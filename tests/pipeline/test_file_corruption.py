@@ -1,6 +1,6 @@
 """Truncated and corrupt files are refused, naming the file and the problem, never misread.
 
-Issue 10, item 2 (a). One small Identification is saved once and one small recording is written
+Corrupt files. One small Identification is saved once and one small recording is written
 once (``Recorder``); Hypothesis then truncates copies at arbitrary byte offsets, XORs arbitrary
 bytes and overwrites arbitrary runs, and substitutes wrongly typed JSON values. Every damaged
 copy must either be refused with the module's error (``ValueError`` for

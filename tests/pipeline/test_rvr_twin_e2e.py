@@ -1,7 +1,7 @@
 """The RVR path end to end on the MuJoCo twin: identify the paper's two sequences, servo one DoF
 at a time, reach a planar goal by turn–drive–turn, and the per-method sequence analysis.
 
-Acceptance (issue 9, item 8): the 1-DoF servo ends within 2 cm and 2° of a goal pose; the planar
+Acceptance: the 1-DoF servo ends within 2 cm and 2° of a goal pose; the planar
 goal reach is reported (printed) with its final errors. Ground truth comes from the twin only.
 """
 
