@@ -37,7 +37,6 @@ registration:
 
 ransac:
   num_hypotheses: 512
-  threshold_m: 0.02
   lo_iterations: 2
   min_inliers: 6
   seed: 0

@@ -39,6 +39,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, OmegaConf
 
 from kpservo.geometry import ransac_kabsch
+from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.vision.camera import (
     DepthRegistration,
     Intrinsics,
@@ -87,7 +88,7 @@ class RegistrationConf:
 @dataclasses.dataclass
 class RansacConf:
     num_hypotheses: int = 512  # 3-point samples per frame
-    threshold_m: float = 0.02  # inlier distance, metres
+    threshold_m: float = DEFAULT_THRESHOLD_M  # inlier distance, metres (geometry.ransac)
     lo_iterations: int = 2  # local-optimisation refits
     min_inliers: int = 6  # below: the frame has no pose
     seed: int = 0  # JAX PRNG seed (frame k uses fold_in(seed, k))
@@ -305,7 +306,7 @@ def baseline_estimator(folder) -> Estimator:
     return Estimator(
         matcher=make_matcher("sift", ratio=0.85),
         depth_kwargs={"method": "nearest"},
-        ransac=RansacConf(num_hypotheses=512, threshold_m=0.02, lo_iterations=2, min_inliers=6),
+        ransac=RansacConf(num_hypotheses=512, lo_iterations=2, min_inliers=6),
         intrinsics=folder.intrinsics,
         registration=DepthRegistration(),
         depth_intrinsics=folder.intrinsics,

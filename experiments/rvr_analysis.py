@@ -44,6 +44,8 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
+
 log = logging.getLogger("kpservo.rvr_analysis")
 
 
@@ -72,7 +74,7 @@ class AnalysisConf:
     mask_dilate_px: int = 8  # motion masks dilated by this for the matchers
     ratio_threshold: float = 10.0  # rank-1 verdict σ1/σ2 > this (paper)
     num_hypotheses: int = 256  # RANSAC-KU minimal samples per frame
-    threshold_m: float = 0.02  # RANSAC-KU inlier threshold, metres
+    threshold_m: float = DEFAULT_THRESHOLD_M  # RANSAC-KU inlier distance, m (geometry.ransac)
     refine: str = "ray"  # "ray" (covariance-weighted GN) or "none" (plain KU, the paper's)
     seed: int = 0  # RANSAC keys
 

@@ -1,8 +1,5 @@
-# Decoupled PD with the paper's gains (Sec. III-A): u = M^-1 (kp e + kd de) / dt.
-kp: 0.2
-kd: 0.3
-derivative_alpha: 0.5
-tol_t_m: 0.003
-tol_r_deg: 0.5
-hold_steps: 5
-max_steps: 300
+# The paper's PD (Sec. III-A): u = M^-1 (kp e + kd de) / dt with kp = 0.2, kd = 0.3 per step.
+# Every value is the schema's default (kpservo/control/settings.py, PIXEL_SERVO, where each
+# default is written once with its reason); override any field here or on the command line,
+# e.g. python experiments/servo.py controller.kp=0.3
+{}

@@ -182,7 +182,7 @@ class WorldKernels:
         ok_all = jnp.concatenate([jnp.ones((1,), bool), ok_k])
         n0 = jnp.maximum(jnp.sum(valid0), 1)
         centroid = jnp.sum(jnp.where(valid0[:, None], P0, 0.0), axis=0) / n0
-        # The core's default noise floors (rotation 0.57°), not the pixel pipeline's 1.15°.
+        # The core's noise floors, the pixel pipeline's too (identify.configspace).
         space = discover_config_space(
             R_all, t_all, ref_centroid=centroid, valid=ok_all, inputs=u_seq
         )

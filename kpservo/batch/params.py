@@ -17,6 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass
+from kpservo.control import ControllerConfig
+from kpservo.control.settings import PAPER_KD, PAPER_KP
+from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.identify import CONFIG_DIM, ROT_SLOTS, TRANS_SLOTS
 from kpservo.sim import observe, tshape
 
@@ -27,6 +30,9 @@ T_SHAPE_ACTUATOR_SLOTS = (TRANS_SLOTS.start, TRANS_SLOTS.start + 1, ROT_SLOTS.st
 # ---------------------------------------------------------------------------------------------
 # Configuration (static) and sweep parameters (traced)
 # ---------------------------------------------------------------------------------------------
+
+
+_PD = ControllerConfig()  # the controller defaults (kpservo.control.settings)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,13 +56,15 @@ class EngineConfig:
     # the reference within 0.25 (hinge ±150°) they stay within 113° of it, clear of log's cut
     # at π, where the rotation chart q_r = axes_rᵀ log R would jump.
     servo_range_fraction: float = 0.5
-    tol_t_m: float = 5e-3  # convergence tolerance on the TRUE body translation error, metres
-    tol_r_deg: float = 1.0  # convergence tolerance on the TRUE rotation error, degrees
+    # Convergence tolerances on the TRUE body error, and the PD's hold count and ė low-pass:
+    # control.ControllerConfig's defaults (values and reasons in kpservo/control/settings.py).
+    tol_t_m: float = _PD.tol_t_m
+    tol_r_deg: float = _PD.tol_r_deg
     # Per-actuator command limit (m/s, m/s, rad/s), far above what PD asks on this task; it
     # only keeps a badly identified M from commanding absurd speeds.
     u_max: tuple[float, float, float] = (1.0, 1.0, 10.0)
-    hold_steps: int = 5  # PD: consecutive in-tolerance measurements before it stops
-    derivative_alpha: float = 0.3  # PD derivative low-pass (see kpservo.control.pd)
+    hold_steps: int = _PD.hold_steps
+    derivative_alpha: float = _PD.derivative_alpha
     fit_robust: bool = True  # Huber IRLS for the input map (outlier poses from RANSAC slips)
     fit_smoothing: int = 0  # moving-average window of the input-map fit (0: none)
     # Slots of the masked (6,) configuration layout that the world's actuators (v1, v2, w)
@@ -114,12 +122,12 @@ class SweepParams:
     profile: Any
 
 
-DEFAULT_RANSAC_THRESHOLD_M = 0.02
+DEFAULT_RANSAC_THRESHOLD_M = DEFAULT_THRESHOLD_M  # geometry.ransac: the one home, with its reason
 
 
 def make_params(
-    kp: float = 0.2,
-    kd: float = 0.3,
+    kp: float = PAPER_KP,
+    kd: float = PAPER_KD,
     ransac_threshold_m: float = DEFAULT_RANSAC_THRESHOLD_M,
     profile: observe.TrackerProfile | None = None,
     **profile_fields,

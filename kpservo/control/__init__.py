@@ -9,12 +9,12 @@ from kpservo.control.pd import (
     pd_restart,
     pd_step,
 )
-from kpservo.control.settings import AXIS_SERVO, PIXEL_SERVO, PDSettings
+from kpservo.control.settings import AXIS_SERVO, PIXEL_SERVO, ControllerConfig
 
 __all__ = [
     "AXIS_SERVO",
     "PIXEL_SERVO",
-    "PDSettings",
+    "ControllerConfig",
     "PDController",
     "PDInfo",
     "PDState",

@@ -26,9 +26,9 @@ from typing import Literal
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, static_field
-from kpservo.control.settings import PDSettings
+from kpservo.control.settings import ControllerConfig
 
-_DEFAULTS = PDSettings()  # the one home of the controller's defaults (control.settings)
+_DEFAULTS = ControllerConfig()  # the one home of the controller's defaults (control.settings)
 
 Saturation = Literal["clip", "scale"]
 

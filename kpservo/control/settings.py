@@ -1,11 +1,12 @@
 """The controller's settings and their defaults, written once: every path reads them here.
 
-``PDSettings`` is the one settings type of the decoupled PD (plain values; ``make_pd_controller``
-turns them into the jitted parameters). Its defaults are the paper's gains and the keypoint-level
-(batch) loop's tolerances; the two pixel-level loops start from the presets below, and each
-difference from the defaults carries its reason. The Hydra schema (pipeline.appconfig), the
-pixel-level servo (pipeline.servo), the RVR+ 1-DoF servo (pipeline.rvr.axis), the batch engine
-(batch.params) and scripts/rvr_run.py all take their controller defaults from this module.
+``ControllerConfig`` is the one settings type of the decoupled PD (plain values;
+``make_pd_controller`` turns them into the jitted parameters). Its defaults are the paper's
+gains and the keypoint-level (batch) loop's tolerances; the two pixel-level loops start from
+the presets below, and each difference from the defaults carries its reason. The Hydra schema
+(pipeline.appconfig), the pixel-level servo (pipeline.servo), the RVR+ 1-DoF servo
+(pipeline.rvr.axis), the batch engine (batch.params) and scripts/rvr_run.py all take their
+controller defaults from this module.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ PAPER_KD = 0.3  # per-step derivative gain, paper Section III-A
 
 
 @dataclasses.dataclass(frozen=True)
-class PDSettings:
+class ControllerConfig:
     """Decoupled PD in configuration space, u = M⁻¹(Kp e + Kd ė)/dt (per-step gains).
 
     Attributes:
@@ -67,9 +68,9 @@ class PDSettings:
 # inside the 5 mm / 1° true-error acceptance. α = 0.5 filters the derivative of that noise more
 # heavily than the batch loop needs; it was set when the loop was tuned on the default scene
 # and the README's pixel-level figures (31 steps, 0.85 mm / 0.22°) rest on it.
-PIXEL_SERVO = PDSettings(derivative_alpha=0.5, tol_t_m=0.003, tol_r_deg=0.5)
+PIXEL_SERVO = ControllerConfig(derivative_alpha=0.5, tol_t_m=0.003, tol_r_deg=0.5)
 
 # The RVR+ 1-DoF servo (pipeline.rvr.axis): the same estimated-error tolerances as the pixel
 # loop; one scalar with its own gain settles without overshoot at the paper's gains, so 3
 # in-tolerance steps confirm it, and 200 steps (20 s at 10 Hz) bound a drive across the view.
-AXIS_SERVO = PDSettings(tol_t_m=0.003, tol_r_deg=0.5, hold_steps=3, max_steps=200)
+AXIS_SERVO = ControllerConfig(tol_t_m=0.003, tol_r_deg=0.5, hold_steps=3, max_steps=200)

@@ -30,6 +30,11 @@ from kpservo._struct import pytree_dataclass
 from kpservo.geometry.kabsch import METHODS, kabsch_umeyama
 from kpservo.geometry.se3 import Pose
 
+# Inlier distance on the 3-D residual ‖Q − (R P + t)‖, metres, for every caller (pixel level,
+# batch engine, apps): 2 % depth noise at 1 m, sampled with a 5×5 median, leaves ~4 mm per
+# point; 2 cm keeps those and still rejects gross outliers (a keypoint on the wrong surface).
+DEFAULT_THRESHOLD_M = 0.02
+
 _HIGHEST = jax.lax.Precision.HIGHEST  # GPU float32 matmuls default to TF32 (~1e-3)
 
 

@@ -35,12 +35,15 @@ import jax.numpy as jnp
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import Pose, so3
 
-# Defaults of the noise floor (RMS amplitude of the centred samples along one principal
-# direction). Chosen between KU pose noise (≈ 1 mm / 0.1° per axis on synthetic planes,
-# scripts/bench_geometry.py) and the smallest motion that must be found (2 cm / 3° RMS):
-# ~4× margin on either side.
+# The noise floors (RMS amplitude of the centred samples along one principal direction),
+# the same at pixel level (pipeline.identification) and keypoint level (batch engine).
+# Translation: between KU pose noise (≈ 1 mm per axis on synthetic planes,
+# scripts/bench_geometry.py) and the smallest motion that must be found (2 cm RMS), ~4× margin
+# either side. Rotation 1.15°: on tilted planes the out-of-plane tilt of per-frame poses from
+# 2 % i.i.d. depth noise reaches 0.6° RMS, which a 0.57° floor counted as motion; 3° RMS of
+# real motion is still found.
 DEFAULT_NOISE_FLOOR_T_M = 5e-3
-DEFAULT_NOISE_FLOOR_R_RAD = 1e-2  # 0.57°
+DEFAULT_NOISE_FLOOR_R_RAD = 2e-2  # 1.15°
 # The paper's rank threshold: σ_d / σ_{d+1} ≥ 10 (Section III-B).
 DEFAULT_RATIO_THRESHOLD = 10.0
 

@@ -15,9 +15,10 @@ from dataclasses import field
 from omegaconf import MISSING  # noqa: F401  (re-exported for apps)
 
 from kpservo.confcheck import check_finite, unknown_keys
+from kpservo.control import PIXEL_SERVO, ControllerConfig
 from kpservo.pipeline.estimate import PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
-from kpservo.pipeline.servo import ControllerConfig, ServoConfig
+from kpservo.pipeline.servo import ServoConfig
 from kpservo.pipeline.tshape_run import SceneConfig
 from kpservo.sim.explore import ExploreConfig
 from kpservo.sim.tshape import TShapeConfig
@@ -63,15 +64,18 @@ class MatcherConf:
 
 @dataclasses.dataclass
 class ControllerConf:
-    kp: float = 0.2  # per-step proportional gain (paper)
-    kd: float = 0.3  # per-step derivative gain (paper)
-    derivative_alpha: float = 0.5  # low-pass on the error derivative, [0, 1)
+    """The controller group (conf/controller/): ``kpservo.control.ControllerConfig``'s fields,
+    defaults from ``control.PIXEL_SERVO`` (values and reasons written there only)."""
+
+    kp: float = PIXEL_SERVO.kp  # per-step proportional gain (paper)
+    kd: float = PIXEL_SERVO.kd  # per-step derivative gain (paper)
+    derivative_alpha: float = PIXEL_SERVO.derivative_alpha  # low-pass on ė, [0, 1)
     u_max: list[float] | None = None  # per-actuator limit (None: no limit)
-    tol_t_m: float = 0.003  # convergence tolerance on the estimated translation error
-    tol_r_deg: float = 0.5  # ... and rotation error
-    hold_steps: int = 5  # steps the error must stay inside the tolerances
-    max_steps: int = 300  # give up after this many control steps
-    run_forever: bool = False  # stabilisation mode
+    tol_t_m: float = PIXEL_SERVO.tol_t_m  # convergence tolerance on the estimated error
+    tol_r_deg: float = PIXEL_SERVO.tol_r_deg  # ... and on the rotation error
+    hold_steps: int = PIXEL_SERVO.hold_steps  # steps the error must stay inside them
+    max_steps: int = PIXEL_SERVO.max_steps  # give up after this many control steps
+    run_forever: bool = PIXEL_SERVO.run_forever  # stabilisation mode
 
     def build(self) -> ControllerConfig:
         kw = dataclasses.asdict(self)
@@ -82,7 +86,7 @@ class ControllerConf:
 @dataclasses.dataclass
 class EstimatorConf:
     num_hypotheses: int = 256  # RANSAC minimal samples per frame
-    threshold_m: float = 0.02  # inlier threshold on the 3-D residual
+    threshold_m: float = PoseEstimatorConfig.threshold_m  # inlier distance on the 3-D residual, m
     min_inliers: int = 8  # fewer = untrustworthy pose
     refine: str = "ray"  # "ray" (covariance-weighted Gauss–Newton) or "none" (plain KU)
     depth_sigma_rel: float = 0.02  # depth σ/z assumed by the refinement

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpservo.geometry import Pose, ransac_kabsch
+from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.geometry.refine import RayNoise, refine_pose_ray_aware
 
 
@@ -24,9 +25,8 @@ class PoseEstimatorConfig:
 
     Attributes:
         num_hypotheses: minimal 3-point hypotheses per frame.
-        threshold_m: inlier threshold on the 3-D residual ‖Q − (R P + t)‖, metres. Depth noise of
-            σ = 2 % at 1 m sampled with a 5×5 median leaves ~4 mm per point; 2 cm keeps
-            those and rejects gross outliers.
+        threshold_m: inlier threshold on the 3-D residual ‖Q − (R P + t)‖, metres (default
+            and reason: ``geometry.ransac.DEFAULT_THRESHOLD_M``).
         min_inliers: fewer inliers than this make the estimate untrustworthy (``ok=False``).
         refine: "ray" (covariance-weighted Gauss–Newton after RANSAC; see
             kpservo.geometry.refine) or "none" (plain KU on the inliers, the paper's baseline).
@@ -39,7 +39,7 @@ class PoseEstimatorConfig:
     """
 
     num_hypotheses: int = 256
-    threshold_m: float = 0.02
+    threshold_m: float = DEFAULT_THRESHOLD_M
     min_inliers: int = 8
     refine: str = "ray"
     depth_sigma_rel: float = 0.02

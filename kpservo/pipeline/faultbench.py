@@ -96,8 +96,9 @@ class Scene:
 def tshape_scene(seed: int, world, ident=None) -> Scene:
     """Identify the T-shape ``world`` (seed ``seed``; or reuse ``ident``, an identification of
     this world), draw start/goal, build the servo."""
+    from kpservo.control import ControllerConfig
     from kpservo.pipeline.identification import IdentificationConfig, run_identification
-    from kpservo.pipeline.servo import ControllerConfig, Servo, ServoConfig
+    from kpservo.pipeline.servo import Servo, ServoConfig
     from kpservo.pipeline.tshape_run import SceneConfig, draw_start_goal, pose_error
     from kpservo.sim.explore import ExploreConfig, explore
 

@@ -12,13 +12,13 @@ of driving blind; if the pose stays untrusted it stops the actuator and reports 
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kpservo.control import PIXEL_SERVO, ControllerConfig
 from kpservo.control.pd import make_pd_controller, pd_init, pd_restart, pd_step
 from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.identification import DepthSamplingConfig, Identification
@@ -33,47 +33,6 @@ from kpservo.vision.trackers.protocol import Tracker
 
 
 @dataclasses.dataclass(frozen=True)
-class ControllerConfig:
-    """Decoupled PD in configuration space, u = M⁻¹(Kp e + Kd ė)/dt (per-step gains).
-
-    Attributes:
-        kp, kd: per-step gains on every configuration entry (paper: 0.2 and 0.3).
-        derivative_alpha: low-pass coefficient of ė in [0, 1) (0 = raw difference).
-        u_max: per-actuator limit (absolute, actuator units) or None for none.
-        tol_t_m, tol_r_deg: convergence tolerances on the *estimated* error.
-        hold_steps: the error must stay inside the tolerances this many steps.
-        max_steps: give up after this many control steps.
-        run_forever: stabilisation mode: never stop on convergence (until max_steps).
-    """
-
-    kp: float = 0.2
-    kd: float = 0.3
-    derivative_alpha: float = 0.5
-    u_max: tuple[float, ...] | None = None
-    tol_t_m: float = 0.003
-    tol_r_deg: float = 0.5
-    hold_steps: int = 5
-    max_steps: int = 300
-    run_forever: bool = False
-
-    def __post_init__(self) -> None:
-        if not (self.kp >= 0 and self.kd >= 0):  # "not >=" also refuses NaN
-            raise ValueError(f"gains must be non-negative, got kp={self.kp}, kd={self.kd}")
-        if self.kp == 0:
-            raise ValueError("kp must be positive: with kp = 0 the loop never moves")
-        if not (math.isfinite(self.kp) and math.isfinite(self.kd)):
-            raise ValueError(f"gains must be finite, got kp={self.kp}, kd={self.kd}")
-        if not 0 <= self.derivative_alpha < 1:
-            raise ValueError(f"derivative_alpha must lie in [0, 1), got {self.derivative_alpha}")
-        if self.u_max is not None and any(not (v > 0 and math.isfinite(v)) for v in self.u_max):
-            raise ValueError(f"u_max entries must be positive, got {self.u_max}")
-        if not (self.tol_t_m > 0 and self.tol_r_deg > 0):
-            raise ValueError("tolerances must be positive")
-        if self.hold_steps < 1 or self.max_steps < 1:
-            raise ValueError("hold_steps and max_steps must be >= 1")
-
-
-@dataclasses.dataclass(frozen=True)
 class ServoConfig:
     """Settings of the servo stage.
 
@@ -82,7 +41,7 @@ class ServoConfig:
         tracker: temporal tracker inside the loop ("lk").
         depth: depth sampling at keypoints.
         estimator: RANSAC-KU settings.
-        controller: PD settings.
+        controller: PD settings (default ``control.PIXEL_SERVO``; its reasons are there).
         q_filter_alpha: exponential smoothing of the measured q in [0, 1) (0 = off).
         dense_acquisition: re-find the identification's dense keypoints when matching goal,
             start and re-acquisition frames (see ``Servo.acquire``); False = sparse matches only.
@@ -103,7 +62,7 @@ class ServoConfig:
     tracker: str = "lk_anchored"
     depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
     estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
-    controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
+    controller: ControllerConfig = PIXEL_SERVO
     q_filter_alpha: float = 0.0
     dense_acquisition: bool = True
     dense_min_inliers: int = 30

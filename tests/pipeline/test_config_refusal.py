@@ -467,10 +467,11 @@ def test_rvr_run_refuses_impossible_safety_limits(rvr_run, monkeypatch, argv, va
 
 def frozen_configs() -> dict[str, type]:
     from kpservo.batch import EngineConfig
+    from kpservo.control import ControllerConfig
     from kpservo.pipeline.estimate import PoseEstimatorConfig
     from kpservo.pipeline.identification import DepthSamplingConfig, IdentificationConfig
     from kpservo.pipeline.rvr import AxisServoConfig, ExcitationConfig, TrackingConfig
-    from kpservo.pipeline.servo import ControllerConfig, ServoConfig
+    from kpservo.pipeline.servo import ServoConfig
     from kpservo.sim.rvr import RVRTwinConfig
     from kpservo.sim.tshape import TShapeConfig
 

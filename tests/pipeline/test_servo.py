@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kpservo.pipeline.servo import ControllerConfig, Servo, ServoConfig, run_gt_servo
+from kpservo.control import ControllerConfig
+from kpservo.pipeline.servo import Servo, ServoConfig, run_gt_servo
 from kpservo.pipeline.tshape_run import pose_error
 from kpservo.sim.tshape import TShapeWorld
 

@@ -10,7 +10,12 @@ from dataclasses import field
 from pathlib import Path
 from typing import Any
 
+from kpservo.batch.params import EngineConfig
 from kpservo.confcheck import check_finite, unknown_keys
+from kpservo.control.settings import PAPER_KD, PAPER_KP
+from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
+
+_E = EngineConfig()  # the engine's defaults: EngineConf below reads them, never repeats them
 
 TRACED_AXES = (
     "profile",
@@ -49,17 +54,17 @@ class WorldConf:
 class EngineConf:
     """kpservo.batch.EngineConfig's knobs (static: one compile per distinct value)."""
 
-    num_keypoints: int = 128  # N body keypoints per world
-    num_hypotheses: int = 128  # H RANSAC hypotheses per pose
-    ident_steps: int = 120  # T, excitation steps (paper)
-    servo_steps: int = 300  # servo steps before giving up
-    ransac_min_inliers: int = 6  # fewer final inliers -> pose not ok
-    ident_init_fraction: float = 0.25  # reference pose drawn within this fraction of the ranges
-    servo_range_fraction: float = 0.5  # start/goal drawn within this fraction of the ranges
-    tol_t_m: float = 0.005  # success: true final translation error, metres
-    tol_r_deg: float = 1.0  # success: true final rotation error, degrees
-    hold_steps: int = 5  # PD: in-tolerance steps before it stops
-    derivative_alpha: float = 0.3  # PD derivative low-pass
+    num_keypoints: int = _E.num_keypoints  # N body keypoints per world
+    num_hypotheses: int = _E.num_hypotheses  # H RANSAC hypotheses per pose
+    ident_steps: int = _E.ident_steps  # T, excitation steps (paper)
+    servo_steps: int = _E.servo_steps  # servo steps before giving up
+    ransac_min_inliers: int = _E.ransac_min_inliers  # fewer final inliers -> pose not ok
+    ident_init_fraction: float = _E.ident_init_fraction  # reference pose within this fraction
+    servo_range_fraction: float = _E.servo_range_fraction  # start/goal within this fraction
+    tol_t_m: float = _E.tol_t_m  # success: true final translation error, metres
+    tol_r_deg: float = _E.tol_r_deg  # success: true final rotation error, degrees
+    hold_steps: int = _E.hold_steps  # PD: in-tolerance steps before it stops
+    derivative_alpha: float = _E.derivative_alpha  # PD derivative low-pass
 
 
 @dataclasses.dataclass
@@ -73,7 +78,7 @@ class CellConf:
     outlier_rate: float | None = None  # outliers per point and frame
     dropout_rate: float | None = None  # i.i.d. dropouts per point and frame
     gains: str = "paper"  # a key of gain_sets
-    ransac_threshold_m: float = 0.02  # RANSAC inlier distance, metres
+    ransac_threshold_m: float = DEFAULT_THRESHOLD_M  # RANSAC inlier distance, metres
     tilt_deg: float | None = None  # static: plane tilt fixed for every world (None: drawn)
     num_keypoints: int | None = None  # static: overrides engine.num_keypoints
     num_hypotheses: int | None = None  # static: overrides engine.num_hypotheses
@@ -94,7 +99,7 @@ class VmapConf:
 
 
 def _default_gain_sets() -> dict[str, list[float]]:
-    return {"paper": [0.2, 0.3], "soft": [0.1, 0.2], "stiff": [0.4, 0.3]}
+    return {"paper": [PAPER_KP, PAPER_KD], "soft": [0.1, 0.2], "stiff": [0.4, 0.3]}
 
 
 @dataclasses.dataclass

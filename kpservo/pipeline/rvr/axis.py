@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kpservo.control import AXIS_SERVO
 from kpservo.control.pd import make_pd_controller, pd_init, pd_restart, pd_step
 from kpservo.geometry.se2 import wrap_angle
 from kpservo.pipeline.estimate import PoseEstimate
@@ -51,15 +52,17 @@ class AxisServoConfig:
     """
 
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
-    kp: float = 0.2
-    kd: float = 0.3
-    derivative_alpha: float = 0.3
+    kp: float = AXIS_SERVO.kp  # controller defaults and their reasons: control.settings
+    kd: float = AXIS_SERVO.kd
+    derivative_alpha: float = AXIS_SERVO.derivative_alpha
+    # The servo's own command limits, inside the RVR's (2 m/s, 624°/s) and the run script's
+    # safety caps (conf/hardware/limits.yaml): the 1-DoF PD needs far less on 1 m of floor.
     max_linear_m_s: float = 0.4
     max_angular_rad_s: float = 1.5
-    tol_t_m: float = 0.003
-    tol_r_deg: float = 0.5
-    hold_steps: int = 3
-    max_steps: int = 200
+    tol_t_m: float = AXIS_SERVO.tol_t_m
+    tol_r_deg: float = AXIS_SERVO.tol_r_deg
+    hold_steps: int = AXIS_SERVO.hold_steps
+    max_steps: int = AXIS_SERVO.max_steps
     max_lost: int = 50
     max_frame_age_s: float | None = None
     max_innovation_t_m: float | None = None
