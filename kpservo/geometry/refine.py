@@ -95,6 +95,26 @@ def _chol_solve3(S: jnp.ndarray, e: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([y1, y2, y3], axis=1)
 
 
+def marquardt_step(r_of, lam, dtype) -> jnp.ndarray:
+    """One damped Gauss–Newton step δ (6,) of the residual function ``r_of(δ) -> (K,)`` at 0.
+
+    Jacobian by forward-mode autodiff (6 columns), normal equations at HIGHEST precision, and
+    Marquardt's scaling: damp and solve where JᵀJ has a unit diagonal. One λ·mean(diag A) for
+    all six mixes rad² with m²: for scenes far from 1 m it froze rotation (1e-3 m) or
+    translation (1e3 m) and the refinement stopped short (0.03 rad left at 1e-4 m). A
+    non-finite step is returned as 0 (the caller's cost test then rejects it).
+    """
+    zero = jnp.zeros(6, dtype)
+    r, J = r_of(zero), jax.jacfwd(r_of)(zero)  # (K,), (K, 6)
+    A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
+    g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
+    diag = jnp.diagonal(A)
+    s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
+    A_s = A * s[:, None] * s[None, :]
+    delta = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
+    return jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+
+
 def refine_pose_ray_aware(
     P: jnp.ndarray,
     Q: jnp.ndarray,
@@ -161,18 +181,7 @@ def refine_pose_ray_aware(
         def r_of(delta):
             return whitened(*perturbed(pose, c, delta)).reshape(-1)
 
-        zero = jnp.zeros(6, dtype)
-        r, J = r_of(zero), jax.jacfwd(r_of)(zero)  # (3N,), (3N, 6)
-        A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
-        g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
-        # Marquardt's scaling: damp and solve where A has a unit diagonal. One λ·mean(diag A)
-        # for all six mixes rad² with m²: for scenes far from 1 m it froze rotation (1e-3 m)
-        # or translation (1e3 m) and the refinement stopped short (0.03 rad left at 1e-4 m).
-        diag = jnp.diagonal(A)
-        s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
-        A_s = A * s[:, None] * s[None, :]
-        delta = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        delta = marquardt_step(r_of, lam, dtype)
         R_new, t_new = perturbed(pose, c, delta)
         r_new = whitened(R_new, t_new)
         cost_new = jnp.sum(r_new * r_new)

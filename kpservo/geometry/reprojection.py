@@ -28,6 +28,7 @@ from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import so3
 from kpservo.geometry.kabsch import usable
 from kpservo.geometry.pinhole import project_points
+from kpservo.geometry.refine import marquardt_step
 from kpservo.geometry.se3 import Pose
 
 _HIGHEST = jax.lax.Precision.HIGHEST
@@ -90,8 +91,8 @@ def refine_pose_reprojection(
     valid: jnp.ndarray,
     intr: jnp.ndarray,
     starts: Pose,
-    noise: ReprojectionNoise,
     *,
+    noise: ReprojectionNoise | None = None,
     iterations: int = 10,
     damping: float = 1e-3,
     min_points: int = 4,
@@ -106,7 +107,7 @@ def refine_pose_reprojection(
             NaN.
         intr: (4,) float ``[fx, fy, cx, cy]`` pixels (``Intrinsics.as_array()``).
         starts: Pose with a leading axis (K, 3, 3) / (K, 3): the starting poses (K ≥ 1).
-        noise: ``ReprojectionNoise``.
+        noise: ``ReprojectionNoise`` (default ``ReprojectionNoise.default()``).
         iterations: static number of Levenberg–Marquardt steps per start.
         damping: initial Levenberg term on the scaled normal matrix (÷3.3 after a step that
             lowers the cost, ×10 after one that does not).
@@ -130,6 +131,7 @@ def refine_pose_reprojection(
         or starts.t.shape != (starts.R.shape[0], 3)
     ):
         raise ValueError(f"starts must be a Pose of (K, 3, 3) / (K, 3), got {starts.R.shape}")
+    noise = ReprojectionNoise.default() if noise is None else noise
     dtype = jnp.result_type(P_ref.dtype, uv.dtype, jnp.float32)
     intr = jnp.asarray(intr, dtype)
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
@@ -182,15 +184,7 @@ def refine_pose_reprojection(
             def r_of(d):
                 return residuals(*perturbed(R, t, c, d), w_rob).reshape(-1)
 
-            zero = jnp.zeros(6, dtype)
-            r, J = r_of(zero), jax.jacfwd(r_of)(zero)
-            A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
-            g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
-            diag = jnp.diagonal(A)
-            s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
-            A_s = A * s[:, None] * s[None, :]
-            d = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
-            d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
+            d = marquardt_step(r_of, lam, dtype)
             R_new, t_new = perturbed(R, t, c, d)
             cost_new = cost_of(R_new, t_new)
             better = jnp.isfinite(cost_new) & (cost_new < cost)

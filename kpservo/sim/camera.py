@@ -89,3 +89,12 @@ def mjcf_render_settings(
     <quality shadowsize="{shadow_px}" offsamples="{samples}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.2 0.2 0.2" specular="0 0 0"/>
   </visual>"""
+
+
+def mjcf_sun(castshadow: bool) -> str:
+    """The worlds' one light: a directional sun straight down (the headlight adds the rest)."""
+    shadow = "true" if castshadow else "false"
+    return (
+        '<light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" '
+        f'diffuse="0.45 0.45 0.45" specular="0 0 0" castshadow="{shadow}"/>'
+    )

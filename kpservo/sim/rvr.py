@@ -49,6 +49,7 @@ from kpservo.sim.camera import (  # noqa: E402
     intrinsics_from_fovy,
     mjcf_camera,
     mjcf_render_settings,
+    mjcf_sun,
 )
 
 
@@ -193,8 +194,7 @@ def build_mjcf(config: RVRTwinConfig) -> tuple[str, dict[str, bytes]]:
     <material name="tread" rgba="0.05 0.05 0.05 1" specular="0" shininess="0"/>
   </asset>
   <worldbody>
-    <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"
-           specular="0 0 0" castshadow="false"/>
+    {mjcf_sun(False)}
     {mjcf_camera(T_W_cam, config.fovy_deg)}
     <geom name="floor" type="mesh" mesh="floor" material="floor" pos="0 0 0"
           contype="0" conaffinity="0"/>

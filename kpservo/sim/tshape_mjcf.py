@@ -6,7 +6,7 @@ import numpy as np
 
 from kpservo.geometry.se3 import Pose
 from kpservo.sim import render as _render
-from kpservo.sim.camera import mjcf_camera, mjcf_render_settings
+from kpservo.sim.camera import mjcf_camera, mjcf_render_settings, mjcf_sun
 
 
 def _top_mesh(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -72,7 +72,6 @@ def build_mjcf(config, T_W_cam: Pose, outline: np.ndarray) -> tuple[str, dict[st
         + m_stem * float(np.sum((c_stem - a) ** 2))
     )
     ixx = iyy = izz  # only rotation about z is possible; any positive values do
-    shadow = "true" if config.shadows else "false"
     hr = config.hinge_range_deg
     r = config.slide_range_m
     box_h = (th - _BOX_GAP_M) / 2
@@ -97,8 +96,7 @@ def build_mjcf(config, T_W_cam: Pose, outline: np.ndarray) -> tuple[str, dict[st
     <material name="side" rgba="0.25 0.25 0.27 1" specular="0" shininess="0"/>
   </asset>
   <worldbody>
-    <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse="0.45 0.45 0.45"
-           specular="0 0 0" castshadow="{shadow}"/>
+    {mjcf_sun(config.shadows)}
     {mjcf_camera(T_W_cam, config.fovy_deg)}
     <geom name="background" type="mesh" mesh="background" material="background"
           pos="0 0 -0.001" contype="0" conaffinity="0"/>

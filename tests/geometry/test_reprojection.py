@@ -48,7 +48,7 @@ def test_exact_data_recovers_the_pose_from_a_perturbed_start():
     R0 = Rotation.from_rotvec([0.03, -0.02, 0.05]).as_matrix() @ R
     res = refine_pose_reprojection(
         P, uv, Q[:, 2], np.ones(len(P), bool), INTR, _starts((R0, t + 0.01)),
-        ReprojectionNoise.default(), iterations=15,
+        noise=ReprojectionNoise.default(), iterations=15,
     )  # fmt: skip
     assert bool(res.ok) and int(res.num_used) == len(P)
     assert _rot_err_deg(res.pose.R, R) < 0.01
@@ -74,7 +74,7 @@ def test_beats_kabsch_under_static_ray_correlated_depth_error(seed):
     ku = kabsch_umeyama(jnp.asarray(P_ref, jnp.float32), jnp.asarray(Q_obs, jnp.float32))
     res = refine_pose_reprojection(
         P_ref, uv_n, Q_obs[:, 2], np.ones(len(P), bool), INTR,
-        _starts((ku.pose.R, ku.pose.t)), ReprojectionNoise.default(sigma_px=0.3),
+        _starts((ku.pose.R, ku.pose.t)), noise=ReprojectionNoise.default(sigma_px=0.3),
     )  # fmt: skip
     e_ku, e_rp = _rot_err_deg(ku.pose.R, R), _rot_err_deg(res.pose.R, R)
     assert bool(res.ok)
@@ -88,7 +88,7 @@ def test_the_lower_cost_start_wins():
     far = (Rotation.from_rotvec([0.0, 0.0, 2.5]).as_matrix() @ R, t + 0.2)
     res = refine_pose_reprojection(
         P, uv, Q[:, 2], np.ones(len(P), bool), INTR, _starts(far, (R, t)),
-        ReprojectionNoise.default(), iterations=3,
+        noise=ReprojectionNoise.default(), iterations=3,
     )  # fmt: skip
     assert int(res.start) == 1 and _rot_err_deg(res.pose.R, R) < 1e-3
 
@@ -104,7 +104,7 @@ def test_outliers_are_downweighted():
     for name, huber in [("huber", 2.0), ("plain", np.inf)]:
         res = refine_pose_reprojection(
             P, uv_o, Q[:, 2], np.ones(len(P), bool), INTR, start,
-            ReprojectionNoise.default(sigma_px=0.3, huber_px=huber), iterations=20,
+            noise=ReprojectionNoise.default(sigma_px=0.3, huber_px=huber), iterations=20,
         )  # fmt: skip
         errs[name] = _rot_err_deg(res.pose.R, R)
     assert errs["huber"] < 0.5 * errs["plain"], errs
@@ -122,7 +122,7 @@ def test_degenerate_inputs_stay_finite_and_say_not_ok():
         (np.ones(10, bool), nan_uv),
     ]:
         res = refine_pose_reprojection(
-            P, uvx, Q[:, 2], valid, INTR, start, ReprojectionNoise.default()
+            P, uvx, Q[:, 2], valid, INTR, start, noise=ReprojectionNoise.default()
         )
         assert not bool(res.ok)
         assert np.all(np.isfinite(np.asarray(res.pose.R))) and np.all(
@@ -131,7 +131,7 @@ def test_degenerate_inputs_stay_finite_and_say_not_ok():
     # Points behind the camera after the start pose are dropped, not used with a negative z.
     flip = _starts((so3.rot_x(np.pi), np.zeros(3)))
     res = refine_pose_reprojection(
-        P, uv, Q[:, 2], np.ones(10, bool), INTR, flip, ReprojectionNoise.default()
+        P, uv, Q[:, 2], np.ones(10, bool), INTR, flip, noise=ReprojectionNoise.default()
     )
     assert np.all(np.isfinite(np.asarray(res.pose.R)))
 
@@ -146,7 +146,7 @@ def test_vmaps_over_problems():
     def one(a, b, c, s):
         valid = jnp.ones(a.shape[0], bool)
         noise = ReprojectionNoise.default()
-        return refine_pose_reprojection(a, b, c, valid, INTR, s, noise, iterations=20)
+        return refine_pose_reprojection(a, b, c, valid, INTR, s, noise=noise, iterations=20)
 
     f = jax.jit(jax.vmap(one))
     res = f(P, uv, z, starts)
