@@ -26,7 +26,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
-from kpservo.batch import ablation  # noqa: E402
+from kpservo.batch import ablation, distributed  # noqa: E402
 
 ablation.register_configs()
 log = logging.getLogger("kpservo.ablate")
@@ -39,7 +39,10 @@ def main(cfg: DictConfig) -> float:
     out = Path(HydraConfig.get().runtime.output_dir)
     cells = ablation.expand_cells(conf)
     log.info("%s: %d cells x %d worlds -> %s", conf.name, len(cells), conf.worlds, out)
-    res = ablation.run_job(conf, out, log=log.info)
+    if conf.distributed.enabled:  # issue 17: one job over several processes (jax.distributed)
+        res = distributed.run_job(conf, out, log=log.info)
+    else:
+        res = ablation.run_job(conf, out, log=log.info)
     for r in res["cells"]:
         log.info(
             "profile=%s sigma=%.3g px gains=%s: success %.2f [%.2f, %.2f], dims %.2f",

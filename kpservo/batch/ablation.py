@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from kpservo.batch.distributed import DistributedConf, is_lead_process  # issue 17
+
 ROOT = Path(__file__).resolve().parents[2]
 PROFILE_DIR = ROOT / "conf" / "profile"
 
@@ -142,6 +144,7 @@ class AblateConf:
     jax_cache_dir: str | None = "~/.cache/kpservo/jax"  # persistent XLA cache (None: off)
     aggregate: bool = True  # aggregate the run / sweep directory when it ends
     write_worlds: bool = True  # write results.csv (a row per world)
+    distributed: DistributedConf = field(default_factory=DistributedConf)  # issue 17: processes
 
 
 def register_configs() -> None:
@@ -683,7 +686,7 @@ class AggregateCallback(_HydraCallback):
     sweep directory (runs in the launching process, whatever the launcher)."""
 
     def on_run_end(self, config, **kwargs) -> None:
-        if config.get("aggregate", True):
+        if config.get("aggregate", True) and is_lead_process():  # issue 17: process 0 only
             _aggregate_quietly(Path(config.hydra.runtime.output_dir))
 
     def on_multirun_end(self, config, **kwargs) -> None:

@@ -114,7 +114,9 @@ class MJXWorld:
         self.mj_model = tshape.build_model(
             config, tshape.camera_pose_in_plane(tilt, az, yaw, config.camera_distance_m)
         )
-        self.model = mjx.put_model(self.mj_model)
+        # This process's own device: MJX's default, jax.devices()[0], belongs to process 0 in a
+        # jax.distributed job, and a model there cannot be read elsewhere (issue 17).
+        self.model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "tshape")
         self.joint_range = np.asarray(self.mj_model.jnt_range, np.float32).copy()
         self._hinge_xy = np.asarray(config.hinge_xy_m, np.float32)
