@@ -132,6 +132,9 @@ def initialize(info: ProcessInfo, *, cpu_collectives: str = "gloo", timeout_s: i
     # Without cross-process collectives on CPU, device_put's input check and the barriers
     # below cannot run between CPU processes (jax 0.10: gloo is the default; set it anyway).
     jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
+    host = info.coordinator.rsplit(":", 1)[0].strip("[]")
+    # JAX's coordinator listens on every interface unless told; a loopback job keeps it there.
+    bind = info.coordinator if host in ("127.0.0.1", "localhost", "::1") else None
     jax.distributed.initialize(
         coordinator_address=info.coordinator,
         num_processes=info.num_processes,
@@ -139,6 +142,7 @@ def initialize(info: ProcessInfo, *, cpu_collectives: str = "gloo", timeout_s: i
         initialization_timeout=timeout_s,
         # A process that fails leaves the others in a barrier; this bounds the wait.
         shutdown_timeout_seconds=timeout_s,
+        coordinator_bind_address=bind,
     )
     devices = jax.devices()
     log.info("process %d/%d (%s, coordinator %s): %d local of %d devices", info.process_id,
