@@ -80,10 +80,10 @@ def first_host(nodelist: str) -> str:
     return prefix + re.split(r"[,-]", ranges)[0]
 
 
-def _slurm_port(env) -> int:
-    # JAX's own choice (jax._src.clusters.slurm_cluster): the job id in the ephemeral range, so
-    # every task of a job agrees without talking.
-    return int(env["SLURM_JOB_ID"]) % 2**12 + (65535 - 2**12 + 1)
+def _job_port(job_id: str) -> int:
+    # JAX's own choice for Slurm (jax._src.clusters.slurm_cluster): the job id in the ephemeral
+    # range, so that every task of a job agrees without talking.
+    return int(job_id) % 2**12 + (65535 - 2**12 + 1)
 
 
 def resolve(conf: DistributedConf, env=None) -> ProcessInfo:
@@ -95,15 +95,17 @@ def resolve(conf: DistributedConf, env=None) -> ProcessInfo:
         import submitit
 
         je = submitit.JobEnvironment()
-        host = je.hostnames[0] if je.hostnames else "127.0.0.1"
-        port = conf.port or (_slurm_port(env) if "SLURM_JOB_ID" in env else None)
+        local = env["SUBMITIT_EXECUTOR"] == "local"  # submitit's local executor: this machine
+        host = "127.0.0.1" if local else je.hostnames[0]
+        job_id = env.get("SUBMITIT_LOCAL_JOB_ID" if local else "SLURM_JOB_ID")
+        port = conf.port or (_job_port(job_id) if job_id else None)
         coord = coord or (f"{host}:{port}" if port else None)
         n = je.num_tasks if n is None else n
         pid = je.global_rank if pid is None else pid
         source = "submitit"
     elif None in (coord, n, pid) and "SLURM_NTASKS" in env:
         if coord is None and "SLURM_STEP_NODELIST" in env:
-            port = conf.port or _slurm_port(env)
+            port = conf.port or _job_port(env["SLURM_JOB_ID"])
             coord = f"{first_host(env['SLURM_STEP_NODELIST'])}:{port}"
         n = int(env["SLURM_NTASKS"]) if n is None else n
         pid = int(env["SLURM_PROCID"]) if pid is None else pid

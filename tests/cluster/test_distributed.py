@@ -9,10 +9,11 @@ import json
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
-from clusterkit import APP, ROOT, TINY, app_env
+from clusterkit import APP, ROOT, TINY, ablate, app_env
 
 from kpservo.batch.distributed import DistributedConf, first_host, merge_shards, resolve
 
@@ -35,13 +36,13 @@ def _rows(path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
-def test_two_processes_equal_one_process(tmp_path, xla_cache, joblib_sweep):
-    out = tmp_path / "two"
+def _two_processes(out, cache) -> None:
+    """ablate.py as two processes of one jax.distributed job (flags), coordinator on loopback."""
     port = _free_port()
     procs = []
     for pid in (0, 1):
         cmd = [sys.executable, str(APP), *TINY, "cell.gains=paper", f"hydra.run.dir={out}",
-               f"jax_cache_dir={xla_cache}", "distributed.enabled=true",
+               f"jax_cache_dir={cache}", "distributed.enabled=true",
                f"distributed.coordinator=127.0.0.1:{port}", "distributed.num_processes=2",
                f"distributed.process_id={pid}", "distributed.timeout_s=120"]  # fmt: skip
         procs.append(subprocess.Popen(cmd, env=app_env(), cwd=ROOT, stdout=subprocess.PIPE,
@@ -57,6 +58,16 @@ def test_two_processes_equal_one_process(tmp_path, xla_cache, joblib_sweep):
     for p, log in zip(procs, logs, strict=True):
         assert p.returncode == 0, log[-6000:]
 
+
+@pytest.fixture(scope="module")
+def two_process_run(tmp_path_factory, xla_cache) -> Path:
+    out = tmp_path_factory.mktemp("distributed") / "two"
+    _two_processes(out, xla_cache)
+    return out
+
+
+def test_two_processes_equal_one_process(two_process_run, joblib_sweep):
+    out = two_process_run
     # each process computed and wrote its own half of the worlds; process 0 merged them
     for pid in (0, 1):
         info = json.loads((out / f"process-{pid}.json").read_text())
@@ -125,3 +136,21 @@ def test_merge_shards_puts_every_world_once_and_refuses_gaps(tmp_path):
         merge_shards(tmp_path, 0, 2, 5)
     with pytest.raises(ValueError, match="shards missing"):
         merge_shards(tmp_path, 0, 3, 4)
+
+
+def test_submitit_local_two_tasks_are_one_engine(tmp_path, xla_cache, two_process_run):
+    """hydra-submitit-launcher, local executor, 2 tasks: the tasks find each other through
+    submitit's environment (no flags) and give the flag-started pair's results exactly."""
+    pytest.importorskip("submitit", reason="submitit not installed (pip install -e '.[cluster]')")
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher",
+                        reason="hydra-submitit-launcher not installed")  # fmt: skip
+    out = tmp_path / "sub2"
+    ablate(["-m", *TINY, "cell.gains=paper", "hydra/launcher=local_submitit",
+            "hydra.launcher.tasks_per_node=2", "distributed.enabled=true",
+            "distributed.timeout_s=120", f"hydra.sweep.dir={out}"], xla_cache)  # fmt: skip
+    infos = [json.loads((out / "0" / f"process-{p}.json").read_text()) for p in (0, 1)]
+    assert [(i["process_id"], i["source"]) for i in infos] == [(0, "submitit"), (1, "submitit")]
+    assert infos[0]["coordinator"].startswith("127.0.0.1:")
+    job = (out / "0" / "results.csv").read_text()
+    assert job == (two_process_run / "results.csv").read_text()
+    assert len(list(out.glob(".submitit/*/*_[01]_log.out"))) == 2  # a log per task
