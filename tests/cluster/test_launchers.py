@@ -95,3 +95,40 @@ def test_aggregate_reruns_on_a_partial_sweep(tmp_path, joblib_sweep):
     assert "2 cells" in proc.stdout
     done = [r for r in _cells(joblib_sweep) if r["job"] == "0"]
     assert _cells(part) == done
+
+
+@pytest.mark.parametrize(
+    "name,plugin,target",
+    [
+        ("slurm", "hydra_submitit_launcher", "SlurmLauncher"),
+        ("local_submitit", "hydra_submitit_launcher", "LocalLauncher"),
+        ("ray_cluster", "hydra_ray_launcher", "RayLauncher"),
+        ("ray_local", "hydra_ray_launcher", "RayLauncher"),
+    ],
+)
+def test_launcher_configs_compose_and_take_overrides(name, plugin, target):
+    pytest.importorskip(f"hydra_plugins.{plugin}", reason=f"{plugin} not installed")
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from kpservo.batch import ablation
+
+    ablation.register_configs()
+    GlobalHydra.instance().clear()
+    over = {
+        "slurm": ["hydra.launcher.partition=gpu", "hydra.launcher.gpus_per_task=1",
+                  "hydra.launcher.timeout_min=5"],
+        "ray_cluster": ["hydra.launcher.ray.init.address=10.0.0.1:6379"],
+    }.get(name, [])  # fmt: skip
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        cfg = compose("ablate", overrides=[f"hydra/launcher={name}", *over],
+                      return_hydra_config=True)  # fmt: skip
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith(target)
+    if name == "slurm":
+        assert (launcher.partition, launcher.gpus_per_task, launcher.timeout_min) == ("gpu", 1, 5)
+    if name == "ray_cluster":
+        assert launcher.ray.init.address == "10.0.0.1:6379"
+        assert launcher.ray.init.object_store_memory is None
+    if name == "ray_local":
+        assert launcher.ray.init._node_ip_address == "127.0.0.1"
