@@ -7,7 +7,9 @@
 
 A job (one process, one compiled Engine) runs its ``cell`` crossed with the traced axes listed
 under ``vmap``, every (cell, world) in one vmapped ``Engine.run``; Hydra multirun spreads jobs
-over processes (conf/hydra/launcher/local.yaml: joblib) or a cluster (slurm.yaml, ray.yaml).
+over processes (conf/hydra/launcher/local.yaml: joblib) or a cluster (slurm.yaml,
+ray_cluster.yaml; docs/cluster.md); ``distributed.enabled=true`` runs one job over several
+processes (kpservo.batch.distributed).
 Each job writes results.csv (a row per world) and summary.json (a row per cell) into its run
 directory; when the run or sweep ends, ``kpservo.batch.ablation.aggregate`` writes summary.csv,
 summary.md and the PNG plots into the run / sweep directory. Schema: AblateConf in
@@ -25,7 +27,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from kpservo.batch import ablation  # noqa: E402
+from kpservo.batch import ablation, distributed
 
 ablation.register_configs()
 log = logging.getLogger("kpservo.ablate")
@@ -50,7 +52,10 @@ def main(cfg: DictConfig) -> float:
     out = Path(HydraConfig.get().runtime.output_dir)
     cells = ablation.expand_cells(conf)
     log.info("%s: %d cells x %d worlds -> %s", conf.name, len(cells), conf.worlds, out)
-    res = ablation.run_job(conf, out, log=log.info)
+    if conf.distributed.enabled:  # one job over several processes (jax.distributed)
+        res = distributed.run_job(conf, out, log=log.info)
+    else:
+        res = ablation.run_job(conf, out, log=log.info)
     for r in res["cells"]:
         log.info(
             "profile=%s sigma=%.3g px gains=%s: success %.2f [%.2f, %.2f], dims %.2f",

@@ -10,6 +10,7 @@ from dataclasses import field
 from pathlib import Path
 from typing import Any
 
+from kpservo.batch.distributed import DistributedConf
 from kpservo.batch.params import EngineConfig
 from kpservo.confcheck import check_finite, unknown_keys
 from kpservo.control.settings import PAPER_KD, PAPER_KP
@@ -122,6 +123,7 @@ class AblateConf:
     jax_cache_dir: str | None = "~/.cache/kpservo/jax"  # persistent XLA cache (None: off)
     aggregate: bool = True  # aggregate the run / sweep directory when it ends
     write_worlds: bool = True  # write results.csv (a row per world)
+    distributed: DistributedConf = field(default_factory=DistributedConf)  # several processes
 
 
 def register_configs() -> None:

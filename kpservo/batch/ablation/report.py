@@ -12,6 +12,7 @@ import numpy as np
 
 from kpservo.batch.ablation.config import NOISE_AXES, STATIC_AXES, TRACED_AXES
 from kpservo.batch.ablation.job import wilson_interval
+from kpservo.batch.distributed import is_lead_process
 
 SUMMARY_COLUMNS = (
     "profile", "eff_pixel_sigma_px", "pixel_noise_scale", "pixel_sigma_px", "eff_depth_sigma_rel",
@@ -234,7 +235,7 @@ class AggregateCallback(_HydraCallback):
     sweep directory (runs in the launching process, whatever the launcher)."""
 
     def on_run_end(self, config, **kwargs) -> None:
-        if config.get("aggregate", True):
+        if config.get("aggregate", True) and is_lead_process():  # process 0 only
             _aggregate_quietly(Path(config.hydra.runtime.output_dir))
 
     def on_multirun_end(self, config, **kwargs) -> None:
