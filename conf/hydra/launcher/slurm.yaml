@@ -4,7 +4,7 @@
 # One Slurm job per Hydra job (sweep cell group), submitted as one job array; every field is
 # an override (hydra.launcher.<field>=...). One job over several GPUs/nodes as ONE engine
 # (jax.distributed): hydra.launcher.tasks_per_node=G hydra.launcher.gpus_per_task=1
-# distributed.enabled=true (docs/cluster.md).
+# distributed.enabled=true (README, "Running on a cluster").
 defaults:
   - submitit_slurm
 
