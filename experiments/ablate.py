@@ -8,8 +8,8 @@
 A job (one process, one compiled Engine) runs its ``cell`` crossed with the traced axes listed
 under ``vmap``, every (cell, world) in one vmapped ``Engine.run``; Hydra multirun spreads jobs
 over processes (conf/hydra/launcher/local.yaml: joblib) or a cluster (slurm.yaml,
-ray_cluster.yaml; README "Running on a cluster"); ``distributed.enabled=true`` runs one job over several
-processes (kpservo.batch.distributed).
+ray_cluster.yaml; README "Running on a cluster"); ``distributed.enabled=true`` runs one job
+over several processes (kpservo.batch.distributed).
 Each job writes results.csv (a row per world) and summary.json (a row per cell) into its run
 directory; when the run or sweep ends, ``kpservo.batch.ablation.aggregate`` writes summary.csv,
 summary.md and the PNG plots into the run / sweep directory. Schema: AblateConf in

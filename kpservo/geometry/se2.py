@@ -10,6 +10,11 @@ import math
 
 import numpy as np
 
+# A unicycle command, the RVR+'s: u = [v, ω], forward speed (m/s) then yaw rate (rad/s). Linear
+# first: the opposite order to the twist [ω; ν] of the configuration space. Every reader and
+# writer of such a command indexes it by these names.
+CMD_V, CMD_OMEGA = 0, 1
+
 
 def wrap_angle(a):
     """Angle(s) in radians -> the same in (−π, π]."""

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from kpservo.geometry.se2 import CMD_OMEGA, CMD_V
+
 log = logging.getLogger(__name__)
 
 TARGET_NORDIC, TARGET_ST = 1, 2  # the RVR's two processors; driving lives on the ST
@@ -284,7 +286,7 @@ class RVRDriver:
         if not np.all(np.isfinite(u)):
             self.stop()
             raise ValueError(f"non-finite command {u.tolist()}; the robot was stopped")
-        v, w = float(u[0]), float(u[1])
+        v, w = float(u[CMD_V]), float(u[CMD_OMEGA])
         vc = min(max(v, -self.max_linear_m_s), self.max_linear_m_s)
         wc = min(max(w, -self.max_angular_rad_s), self.max_angular_rad_s)
         if vc != v:

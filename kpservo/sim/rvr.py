@@ -142,8 +142,8 @@ class RVRTwinConfig:
 def body_velocity(u: np.ndarray, config: RVRTwinConfig) -> np.ndarray:
     """u = (v m/s, w rad/s) -> body-frame twist (v_x m/s, v_y m/s, w' rad/s) of B's origin,
     after saturation, tread asymmetry, slip and the turning-point offset (module docstring)."""
-    v = float(np.clip(u[0], -config.max_linear_m_s, config.max_linear_m_s))
-    w = float(np.clip(u[1], -config.max_angular_rad_s, config.max_angular_rad_s))
+    v = float(np.clip(u[se2.CMD_V], -config.max_linear_m_s, config.max_linear_m_s))
+    w = float(np.clip(u[se2.CMD_OMEGA], -config.max_angular_rad_s, config.max_angular_rad_s))
     b, a, s = config.track_width_m, config.track_asymmetry, config.slip
     vl, vr = (v - 0.5 * w * b) * (1 - 0.5 * a), (v + 0.5 * w * b) * (1 + 0.5 * a)
     vx = (1 - s) * 0.5 * (vl + vr)

@@ -83,7 +83,8 @@ def test_two_processes_equal_one_process(two_process_run, joblib_sweep):
                 assert a[k] == b[k], (k, a, b)
             else:
                 # float32 round-off (XLA vectorises 8 worlds differently from 4), grown through
-                # the closed loop: 0.2 % at most on the full smoke ablation (README, "Running on a cluster")
+                # the closed loop: 0.2 % at most on the full smoke ablation (README, "Running on
+                # a cluster")
                 assert float(b[k]) == pytest.approx(float(a[k]), rel=5e-3, abs=1e-5), (k, a, b)
     s1 = json.loads((joblib_sweep / "0" / "summary.json").read_text())
     s2 = json.loads((out / "summary.json").read_text())

@@ -10,9 +10,13 @@ import dataclasses
 
 import numpy as np
 
+from kpservo.geometry.se2 import CMD_OMEGA, CMD_V
+from kpservo.identify import ROT_SLOTS, TRANS_SLOTS
+
 KINDS = ("translation", "rotation")
-INPUT_OF_DOF = {"translation": 0, "rotation": 1}  # u = [v, ω]
-SLOT_OF_DOF = {"translation": 0, "rotation": 3}  # first entry of q_t / q_r in the (6,) layout
+INPUT_OF_DOF = {"translation": CMD_V, "rotation": CMD_OMEGA}  # u = [v, ω] (geometry.se2)
+# First entry of q_t / q_r in the (6,) layout (identify.TRANS_SLOTS / ROT_SLOTS).
+SLOT_OF_DOF = {"translation": TRANS_SLOTS.start, "rotation": ROT_SLOTS.start}
 
 
 # ---- excitation ---------------------------------------------------------------------------
