@@ -51,6 +51,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kpservo.batch import EngineConfig, make_engine, make_params  # noqa: E402
+from kpservo.geometry.pinhole import project_points
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -241,7 +242,7 @@ class LoopBaseline:
         fx, fy, cx, cy, W, Hh = self.intr
         n = len(self.pts)
         X = self.pts @ R.T + t
-        uv = np.stack([fx * X[:, 0] / X[:, 2] + cx, fy * X[:, 1] / X[:, 2] + cy], 1)
+        uv = project_points(X, fx, fy, cx, cy)
         uv += self.sigma_px * self.rng.standard_normal((n, 2))
         out = self.rng.random(n) < self.outlier_rate
         ang = self.rng.random(n) * 2 * np.pi

@@ -48,6 +48,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from kpservo.geometry.pinhole import project_points
+
 # Fields of kpservo.sim.observe.TrackerProfile that a profile file sets.
 PROFILE_FIELDS = (
     "pixel_sigma_px",
@@ -87,7 +89,7 @@ def project_body(points_B: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarr
     pc = np.asarray(points_B, float) @ np.asarray(R, float).T + np.asarray(t, float)
     z = pc[:, 2]
     zs = np.where(z > 1e-9, z, 1.0)
-    uv = np.stack([K[0] * pc[:, 0] / zs + K[2], K[1] * pc[:, 1] / zs + K[3]], axis=1)
+    uv = project_points(pc, K[0], K[1], K[2], K[3], z=zs)
     return uv, z
 
 
