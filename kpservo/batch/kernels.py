@@ -43,6 +43,7 @@ from kpservo.control import make_pd_controller, pd_init, pd_step
 from kpservo.geometry import Pose, so3
 from kpservo.geometry.ransac import ransac_kabsch
 from kpservo.identify import CONFIG_DIM, ConfigSpace, discover_config_space, fit_input_map_masked
+from kpservo.identify.configspace import TRACKED_NOISE_FLOOR_R_RAD
 from kpservo.sim import observe
 from kpservo.sim.explore import ExploreConfig, explore_jax
 from kpservo.sim.mjx_world import MJXState, MJXWorld
@@ -182,10 +183,11 @@ class WorldKernels:
         ok_all = jnp.concatenate([jnp.ones((1,), bool), ok_k])
         n0 = jnp.maximum(jnp.sum(valid0), 1)
         centroid = jnp.sum(jnp.where(valid0[:, None], P0, 0.0), axis=0) / n0
-        # The core's noise floors, the pixel pipeline's too (identify.configspace).
+        # The floors of identification from tracked keypoints, the pixel pipeline's too.
         space = discover_config_space(
-            R_all, t_all, ref_centroid=centroid, valid=ok_all, inputs=u_seq
-        )
+            R_all, t_all, ref_centroid=centroid, valid=ok_all, inputs=u_seq,
+            noise_floor_r=TRACKED_NOISE_FLOOR_R_RAD,
+        )  # fmt: skip
         q = space.to_configs(R_all, t_all)  # (T+1, 6)
         fit = fit_input_map_masked(
             q,

@@ -35,15 +35,18 @@ import jax.numpy as jnp
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import Pose, so3
 
-# The noise floors (RMS amplitude of the centred samples along one principal direction),
-# the same at pixel level (pipeline.identification) and keypoint level (batch engine).
-# Translation: between KU pose noise (≈ 1 mm per axis on synthetic planes,
-# scripts/bench_geometry.py) and the smallest motion that must be found (2 cm RMS), ~4× margin
-# either side. Rotation 1.15°: on tilted planes the out-of-plane tilt of per-frame poses from
-# 2 % i.i.d. depth noise reaches 0.6° RMS, which a 0.57° floor counted as motion; 3° RMS of
-# real motion is still found.
+# Noise floors: the RMS amplitude of the centred samples along one principal direction below
+# which it counts as noise. Translation 5 mm: between KU pose noise (≈ 1 mm per axis on
+# synthetic planes, scripts/bench_geometry.py) and the smallest motion that must be found (2 cm
+# RMS), ~4× margin either side. Rotation, core default 0.57° (0.1° pose noise, 3° motion: the
+# same margins).
 DEFAULT_NOISE_FLOOR_T_M = 5e-3
-DEFAULT_NOISE_FLOOR_R_RAD = 2e-2  # 1.15°
+DEFAULT_NOISE_FLOOR_R_RAD = 1e-2  # 0.57°
+# Rotation floor of identification from TRACKED keypoints, the same at pixel level
+# (pipeline.identification) and keypoint level (the batch engine): on tilted planes the
+# out-of-plane tilt of per-frame poses from 2 % depth noise reaches 0.6° RMS, which the 0.57°
+# floor counts as motion; 3° RMS of real motion is still found.
+TRACKED_NOISE_FLOOR_R_RAD = 2e-2  # 1.15°
 # The paper's rank threshold: σ_d / σ_{d+1} ≥ 10 (Section III-B).
 DEFAULT_RATIO_THRESHOLD = 10.0
 

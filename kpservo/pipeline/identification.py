@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_report
-from kpservo.identify.configspace import DEFAULT_NOISE_FLOOR_R_RAD, DEFAULT_NOISE_FLOOR_T_M
+from kpservo.identify.configspace import DEFAULT_NOISE_FLOOR_T_M, TRACKED_NOISE_FLOOR_R_RAD
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.rgbd import Intrinsics, RGBDFrame
@@ -83,7 +83,7 @@ class IdentificationConfig:
         ratio_threshold: σ_d/σ_{d+1} rank threshold (paper: 10).
         noise_floor_t_m, noise_floor_r_rad: RMS amplitude below which a principal direction
             counts as noise (see discover_config_space); the defaults and their reasons are
-            ``identify.configspace.DEFAULT_NOISE_FLOOR_*`` (the batch engine's too).
+            ``identify.configspace`` (``TRACKED_NOISE_FLOOR_R_RAD``: the batch engine's too).
         translation_origin: "pivot" (pivot-compensated translations) or "raw" (paper's KU t).
         robust_fit: fit M with a Huber loss (IRLS) instead of plain least squares.
         seed: base of the RANSAC keys.
@@ -99,7 +99,7 @@ class IdentificationConfig:
     estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
     ratio_threshold: float = 10.0
     noise_floor_t_m: float = DEFAULT_NOISE_FLOOR_T_M
-    noise_floor_r_rad: float = DEFAULT_NOISE_FLOOR_R_RAD
+    noise_floor_r_rad: float = TRACKED_NOISE_FLOOR_R_RAD
     translation_origin: str = "pivot"
     robust_fit: bool = False
     seed: int = 0
