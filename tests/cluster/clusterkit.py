@@ -38,10 +38,13 @@ def app_env() -> dict[str, str]:
     return env
 
 
-def ablate(args, cache: Path, timeout: int = 900) -> subprocess.CompletedProcess:
-    """Run experiments/ablate.py with ``args``; fail the test with its output tail if it fails."""
+def ablate(
+    args, cache: Path, timeout: int = 900, env: dict | None = None
+) -> subprocess.CompletedProcess:
+    """Run experiments/ablate.py with ``args`` (``env`` added to the app's environment); fail
+    the test with its output tail if it fails."""
     cmd = [sys.executable, str(APP), *args, f"jax_cache_dir={cache}"]
-    proc = subprocess.run(cmd, env=app_env(), capture_output=True, text=True, timeout=timeout,
-                          cwd=ROOT)  # fmt: skip
+    proc = subprocess.run(cmd, env={**app_env(), **(env or {})}, capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)  # fmt: skip
     assert proc.returncode == 0, f"{' '.join(cmd)}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     return proc

@@ -66,7 +66,7 @@ def two_process_run(tmp_path_factory, xla_cache) -> Path:
     return out
 
 
-def test_two_processes_equal_one_process(two_process_run, joblib_sweep):
+def test_two_processes_equal_one_process(two_process_run, joblib_sweep, tmp_path, xla_cache):
     out = two_process_run
     # each process computed and wrote its own half of the worlds; process 0 merged them
     for pid in (0, 1):
@@ -74,17 +74,23 @@ def test_two_processes_equal_one_process(two_process_run, joblib_sweep):
         assert (info["process_id"], info["num_processes"], info["devices"]) == (pid, 2, 2)
         with np.load(out / "shards" / f"chunk-0000.process-{pid}.npz") as z:
             assert sorted(z["world_index"]) == list(range(4 * pid, 4 * pid + 4))
-    one = _rows(joblib_sweep / "0" / "results.csv")  # the same cells, one process
-    two = _rows(out / "results.csv")
-    assert len(one) == len(two) == 8 and list(one[0]) == list(two[0])
-    for a, b in zip(one, two, strict=True):
+    # One process over the same mesh (two host devices, 4 worlds each): identical to the last
+    # digit, every world and every column.
+    one = tmp_path / "one_process_two_devices"
+    ablate([*TINY, "cell.gains=paper", f"hydra.run.dir={one}"], xla_cache,
+           env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})  # fmt: skip
+    assert (one / "results.csv").read_text() == (out / "results.csv").read_text()
+    assert _rows(one / "results.csv") and len(_rows(one / "results.csv")) == 8
+    # One process on one device (8 worlds on it): every discrete outcome the same; floats differ
+    # by float32 round-off (XLA vectorises 8 worlds differently from 4), grown through the
+    # closed loop (0.2 % at most on the full smoke ablation).
+    a_rows, b_rows = _rows(joblib_sweep / "0" / "results.csv"), _rows(out / "results.csv")
+    assert len(a_rows) == len(b_rows) == 8 and list(a_rows[0]) == list(b_rows[0])
+    for a, b in zip(a_rows, b_rows, strict=True):
         for k in a:
             if k in DISCRETE or not _is_float(a[k]):
                 assert a[k] == b[k], (k, a, b)
             else:
-                # float32 round-off (XLA vectorises 8 worlds differently from 4), grown through
-                # the closed loop: 0.2 % at most on the full smoke ablation (README, "Running on
-                # a cluster")
                 assert float(b[k]) == pytest.approx(float(a[k]), rel=5e-3, abs=1e-5), (k, a, b)
     s1 = json.loads((joblib_sweep / "0" / "summary.json").read_text())
     s2 = json.loads((out / "summary.json").read_text())

@@ -29,5 +29,6 @@ analysis:
   refine: ray
   seed: 0
 acceptance_min: 4
+keep_recordings: false
 torch_threads: 1
 figures: true

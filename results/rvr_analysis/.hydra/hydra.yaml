@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /work/main/results/rvr_analysis
+    dir: /tmp/rvr_new
   sweep:
     dir: multirun/rvr_analysis/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/work/main/results/rvr_analysis
+    - hydra.run.dir=/tmp/rvr_new
     - hydra.mode=RUN
     task: []
   job:
@@ -130,7 +130,7 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/rvrw
+    cwd: /work/main
     config_sources:
     - path: hydra.conf
       schema: pkg
@@ -141,7 +141,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/rvr_analysis
+    output_dir: /tmp/rvr_new
     choices:
       hydra/env: default
       hydra/callbacks: null
