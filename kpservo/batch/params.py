@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass
-from kpservo.control import ControllerConfig
+from kpservo.control import BATCH_SERVO
 from kpservo.control.settings import PAPER_KD, PAPER_KP
 from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.identify import CONFIG_DIM, ROT_SLOTS, TRANS_SLOTS
@@ -32,7 +32,7 @@ T_SHAPE_ACTUATOR_SLOTS = (TRANS_SLOTS.start, TRANS_SLOTS.start + 1, ROT_SLOTS.st
 # ---------------------------------------------------------------------------------------------
 
 
-_PD = ControllerConfig()  # the controller defaults (kpservo.control.settings)
+_PD = BATCH_SERVO  # the batch loop's controller settings (kpservo.control.settings)
 
 
 @dataclasses.dataclass(frozen=True)

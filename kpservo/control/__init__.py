@@ -9,10 +9,11 @@ from kpservo.control.pd import (
     pd_restart,
     pd_step,
 )
-from kpservo.control.settings import AXIS_SERVO, PIXEL_SERVO, ControllerConfig
+from kpservo.control.settings import AXIS_SERVO, BATCH_SERVO, PIXEL_SERVO, ControllerConfig
 
 __all__ = [
     "AXIS_SERVO",
+    "BATCH_SERVO",
     "PIXEL_SERVO",
     "ControllerConfig",
     "PDController",

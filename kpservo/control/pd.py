@@ -26,9 +26,9 @@ from typing import Literal
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, static_field
-from kpservo.control.settings import ControllerConfig
+from kpservo.control.settings import BATCH_SERVO
 
-_DEFAULTS = ControllerConfig()  # the one home of the controller's defaults (control.settings)
+_DEFAULTS = BATCH_SERVO  # the one home of the controller's defaults (control.settings)
 
 Saturation = Literal["clip", "scale"]
 

@@ -2,8 +2,9 @@
 
 ``ControllerConfig`` is the one settings type of the decoupled PD (plain values;
 ``make_pd_controller`` turns them into the jitted parameters). Its defaults are the paper's
-gains and the keypoint-level (batch) loop's tolerances; the two pixel-level loops start from
-the presets below, and each difference from the defaults carries its reason. The Hydra schema
+gains and the pixel-level T-shape loop's settings (what the apps and ``pipeline.servo`` use);
+the batch engine and the RVR+ 1-DoF servo start from the presets below, and each difference
+from the defaults carries its reason. The Hydra schema
 (pipeline.appconfig), the pixel-level servo (pipeline.servo), the RVR+ 1-DoF servo
 (pipeline.rvr.axis), the batch engine (batch.params) and scripts/rvr_run.py all take their
 controller defaults from this module.
@@ -22,15 +23,18 @@ PAPER_KD = 0.3  # per-step derivative gain, paper Section III-A
 class ControllerConfig:
     """Decoupled PD in configuration space, u = M⁻¹(Kp e + Kd ė)/dt (per-step gains).
 
+    Defaults: the T-shape pixel loop (``pipeline.servo``, the apps' ``controller`` group). It
+    stops on the ESTIMATED error, whose per-frame noise from tracking and RANSAC-KU is about
+    1 mm / 0.2°: 3 mm / 0.5° leaves that as margin inside the 5 mm / 1° true-error acceptance.
+
     Attributes:
         kp, kd: per-step gains on every configuration entry (dimensionless; see control.pd).
-        derivative_alpha: low-pass coefficient of ė in [0, 1) (0 = raw difference). 0.3
-            removes the alternating closed-loop mode of the paper's gains (poles 0.855, 0.035,
-            0 on the kinematic plant; control.pd).
+        derivative_alpha: low-pass coefficient of ė in [0, 1) (0 = raw difference). 0.5 filters
+            the derivative of the estimate's noise; it was set when the pixel loop was tuned on
+            the default scene, and the README's pixel-level figures (31 steps, 0.85 mm / 0.22°)
+            rest on it.
         u_max: per-actuator limit (absolute, actuator units) or None for none.
-        tol_t_m, tol_r_deg: convergence tolerances on the error the loop sees (metres,
-            degrees). 5 mm / 1° is the acceptance on the true error; the batch engine measures
-            the true error, so it stops there.
+        tol_t_m, tol_r_deg: convergence tolerances on the error the loop sees (metres, degrees).
         hold_steps: the error must stay inside the tolerances this many steps.
         max_steps: give up after this many control steps (30 s at 10 Hz).
         run_forever: stabilisation mode: never stop on convergence (until max_steps).
@@ -38,10 +42,10 @@ class ControllerConfig:
 
     kp: float = PAPER_KP
     kd: float = PAPER_KD
-    derivative_alpha: float = 0.3
+    derivative_alpha: float = 0.5
     u_max: tuple[float, ...] | None = None
-    tol_t_m: float = 0.005
-    tol_r_deg: float = 1.0
+    tol_t_m: float = 0.003
+    tol_r_deg: float = 0.5
     hold_steps: int = 5
     max_steps: int = 300
     run_forever: bool = False
@@ -63,14 +67,16 @@ class ControllerConfig:
             raise ValueError("hold_steps and max_steps must be >= 1")
 
 
-# The T-shape pixel loop (pipeline.servo). It stops on the ESTIMATED error, whose per-frame
-# noise from tracking and RANSAC-KU is about 1 mm / 0.2°: 3 mm / 0.5° leaves that as margin
-# inside the 5 mm / 1° true-error acceptance. α = 0.5 filters the derivative of that noise more
-# heavily than the batch loop needs; it was set when the loop was tuned on the default scene
-# and the README's pixel-level figures (31 steps, 0.85 mm / 0.22°) rest on it.
-PIXEL_SERVO = ControllerConfig(derivative_alpha=0.5, tol_t_m=0.003, tol_r_deg=0.5)
+# The T-shape pixel loop: the defaults.
+PIXEL_SERVO = ControllerConfig()
 
-# The RVR+ 1-DoF servo (pipeline.rvr.axis): the same estimated-error tolerances as the pixel
-# loop; one scalar with its own gain settles without overshoot at the paper's gains, so 3
-# in-tolerance steps confirm it, and 200 steps (20 s at 10 Hz) bound a drive across the view.
-AXIS_SERVO = ControllerConfig(tol_t_m=0.003, tol_r_deg=0.5, hold_steps=3, max_steps=200)
+# The batch engine (and ``make_pd_controller``'s defaults): it measures the TRUE body error, so
+# it stops on the 5 mm / 1° acceptance itself; 0.3 removes the alternating closed-loop mode of
+# the paper's gains (poles 0.855, 0.035, 0 on the kinematic plant; control.pd).
+BATCH_SERVO = ControllerConfig(derivative_alpha=0.3, tol_t_m=0.005, tol_r_deg=1.0)
+
+# The RVR+ 1-DoF servo (pipeline.rvr.axis): the pixel loop's estimated-error tolerances; the ė
+# low-pass of the batch loop; one scalar with its own gain settles without overshoot at the
+# paper's gains, so 3 in-tolerance steps confirm it, and 200 steps (20 s at 10 Hz) bound a
+# drive across the view.
+AXIS_SERVO = ControllerConfig(derivative_alpha=0.3, hold_steps=3, max_steps=200)
