@@ -13,6 +13,7 @@ import dataclasses
 
 import numpy as np
 
+from kpservo.geometry.se3 import as_numpy
 from kpservo.rgbd import Intrinsics
 from kpservo.vision.camera import project
 
@@ -20,7 +21,7 @@ from kpservo.vision.camera import project
 def _np_pose(pose) -> tuple[np.ndarray, np.ndarray]:
     """Pose(R, t) (JAX or NumPy) or a (4, 4) matrix -> (R (3, 3), t (3,)) float64."""
     if hasattr(pose, "R"):
-        R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+        R, t = as_numpy(pose)
     else:
         T = np.asarray(pose, np.float64)
         if T.shape != (4, 4):
