@@ -2,7 +2,7 @@
 # run directory (reuse it with experiments/servo.py identification=PATH).
 defaults:
   - app_schema
-  - world: tshape
+  - world: tshape_oakd
   - tracker: lk_anchored
   - matcher: sift
   - controller: paper

@@ -3,7 +3,7 @@
 # and wrong types fail at start-up. Override anything: python experiments/servo.py world.seed=3
 defaults:
   - app_schema
-  - world: tshape
+  - world: tshape_oakd
   - tracker: lk_anchored
   - matcher: sift
   - controller: paper

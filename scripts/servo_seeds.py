@@ -2,10 +2,14 @@
 
 Each seed draws a plane orientation, a start and a goal; the full pixel-level pipeline runs
 (identification, SIFT goal/start matching, anchored-LK servo) beside the ground-truth-pose
-controller on the same scene. Writes results/servo_seeds[_<noise>].json and a markdown table.
+controller on the same scene, and the identification's per-frame pose error against the truth
+(rotation about the plane normal, tilt, in-plane translation) is pooled over the seeds. The
+world is one of conf/world/ (its YAML, as the apps read it). Writes
+results/servo_seeds_<world>_<refine>.json.
 
-    python scripts/servo_seeds.py --seeds 20 --noise iid
-    python scripts/servo_seeds.py --seeds 20 --noise correlated
+    python scripts/servo_seeds.py --seeds 20                          # world tshape_oakd
+    python scripts/servo_seeds.py --seeds 20 --world tshape_correlated
+    python scripts/servo_seeds.py --seeds 20 --world tshape           # i.i.d. depth noise
 """
 
 from __future__ import annotations
@@ -18,11 +22,35 @@ from pathlib import Path
 
 import numpy as np
 
-from kpservo.pipeline.estimate import PoseEstimatorConfig  # noqa: E402
+from kpservo.pipeline.appconfig import WorldConf  # noqa: E402
+from kpservo.pipeline.estimate import REFINE_MODES, PoseEstimatorConfig  # noqa: E402
 from kpservo.pipeline.identification import IdentificationConfig  # noqa: E402
 from kpservo.pipeline.servo import ServoConfig  # noqa: E402
 from kpservo.pipeline.tshape_run import run_tshape  # noqa: E402
-from kpservo.sim.tshape import TShapeConfig  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+ERROR_KEYS = ("about_normal_deg", "tilt_deg", "in_plane_mm", "normal_mm")
+
+
+def world_config(name: str, seed: int):
+    """conf/world/<name>.yaml over WorldConf's defaults, with ``seed`` -> TShapeConfig."""
+    from omegaconf import OmegaConf
+
+    path = REPO / "conf" / "world" / f"{name}.yaml"
+    if not path.is_file():
+        raise SystemExit(f"no world config {path}")
+    merged = OmegaConf.merge(OmegaConf.structured(WorldConf), OmegaConf.load(path))
+    conf = WorldConf(**OmegaConf.to_container(merged))
+    conf.seed = seed
+    return conf.build()
+
+
+def error_table(pooled: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    return {
+        k: {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "frames": len(v)}
+        for k, v in pooled.items()
+        if len(v)
+    }
 
 
 def main() -> None:
@@ -31,8 +59,8 @@ def main() -> None:
     )
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--noise", choices=["iid", "correlated"], default="iid")
-    ap.add_argument("--refine", choices=["ray", "none"], default="ray")
+    ap.add_argument("--world", default="tshape_oakd", help="a conf/world/ config name")
+    ap.add_argument("--refine", choices=REFINE_MODES, default=PoseEstimatorConfig.refine)
     ap.add_argument(
         "--tol-t-mm", type=float, default=5.0, help="acceptance: true translation error"
     )
@@ -41,11 +69,9 @@ def main() -> None:
     args = ap.parse_args()
 
     rows = []
+    pooled = {k: [] for k in ERROR_KEYS}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        world = TShapeConfig(
-            seed=seed, fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0,
-            depth_noise_kind=args.noise,
-        )  # fmt: skip
+        world = world_config(args.world, seed)
         est = PoseEstimatorConfig(refine=args.refine)
         t0 = time.perf_counter()
         try:
@@ -58,6 +84,9 @@ def main() -> None:
             print(json.dumps(row), flush=True)
             continue
         dims = run.ident.dims
+        err = run.ident_pose_error
+        for k in ERROR_KEYS:
+            pooled[k] += err[k].tolist()
         ok = (
             run.servo.converged
             and run.final_error["translation_m"] <= args.tol_t_mm * 1e-3
@@ -77,6 +106,11 @@ def main() -> None:
             "gt_final_t_mm": 1e3 * run.gt_final_error["translation_m"],
             "gt_final_r_deg": run.gt_final_error["rotation_deg"],
             "median_step_compute_ms": 1e3 * float(np.median(run.servo.log["step_s"])),
+            "ident_pose_error": {
+                k: {"median": float(np.median(err[k])), "p90": float(np.percentile(err[k], 90))}
+                for k in ERROR_KEYS
+                if len(err[k])
+            },  # fmt: skip
             "wall_s": time.perf_counter() - t0,
         }
         rows.append(row)
@@ -87,7 +121,7 @@ def main() -> None:
         return float(np.median(vals)) if vals else float("nan")
 
     summary = {
-        "noise": args.noise,
+        "world": args.world,
         "refine": args.refine,
         "seeds": args.seeds,
         "dims_correct": int(sum(r["dims_correct"] for r in rows)),
@@ -98,6 +132,7 @@ def main() -> None:
         "gt_median_final_r_deg": med("gt_final_r_deg"),
         "median_steps": med("steps"),
         "gt_median_steps": med("gt_steps"),
+        "ident_pose_error": error_table(pooled),
         "machine": {"processor": platform.processor(), "node": platform.machine()},
     }
     summary["ratio_t_vs_gt"] = summary["median_final_t_mm"] / max(
@@ -106,12 +141,7 @@ def main() -> None:
     summary["ratio_r_vs_gt"] = summary["median_final_r_deg"] / max(
         summary["gt_median_final_r_deg"], 1e-9
     )
-    out = (
-        args.out
-        or Path(__file__).resolve().parents[1]
-        / "results"
-        / f"servo_seeds_{args.noise}_{args.refine}.json"
-    )
+    out = args.out or REPO / "results" / f"servo_seeds_{args.world}_{args.refine}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"summary": summary, "rows": rows}, indent=2))
     print(json.dumps(summary, indent=2))

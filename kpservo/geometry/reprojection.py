@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import so3
 from kpservo.geometry.kabsch import usable
-from kpservo.geometry.pinhole import project_points
+from kpservo.geometry.pinhole import back_project_points, project_points
 from kpservo.geometry.refine import marquardt_step
 from kpservo.geometry.se3 import Pose
 
@@ -222,3 +222,155 @@ def refine_pose_reprojection(
         ok,
         iterations=int(iterations),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The estimator: RANSAC-KU for inliers and a start, then the reprojection fit
+# ---------------------------------------------------------------------------------------------
+
+
+@pytree_dataclass
+class ReprojectionEstimate:
+    """Result of ``estimate_pose_reprojection`` for one frame.
+
+    Attributes:
+        pose: Pose mapping reference points into the current camera (p_k = R p_0 + t); the
+            identity when ``ok`` is False.
+        inliers: (N,) bool, correspondences whose reprojection residual at ``pose`` is below
+            ``inlier_px`` (all False when ``ok`` is False).
+        num_inliers: () int32.
+        rms_px: () RMS pixel residual over the inliers (0 when not ok).
+        rms_m: () RMS 3-D residual ‖R p + t − q‖ over the inliers that have depth, metres.
+        ku_pose: the RANSAC-KU pose (the 3-D fit), for comparison.
+        ku_ok: () bool, RANSAC-KU's own verdict.
+        start: () int32, the start that won the first fit (0 = RANSAC-KU, 1 = ``prev``).
+        ok: () bool, at least ``min_inliers`` inliers and everything finite.
+    """
+
+    pose: Pose
+    inliers: jnp.ndarray
+    num_inliers: jnp.ndarray
+    rms_px: jnp.ndarray
+    rms_m: jnp.ndarray
+    ku_pose: Pose
+    ku_ok: jnp.ndarray
+    start: jnp.ndarray
+    ok: jnp.ndarray
+
+
+def estimate_pose_reprojection(
+    key: jax.Array,
+    P_ref: jnp.ndarray,
+    uv: jnp.ndarray,
+    z: jnp.ndarray,
+    valid: jnp.ndarray,
+    intr: jnp.ndarray,
+    prev: Pose | None = None,
+    prev_ok: jnp.ndarray | bool = False,
+    *,
+    num_hypotheses: int = 256,
+    threshold: float | jnp.ndarray = 0.02,
+    lo_iterations: int = 2,
+    min_inliers: int = 8,
+    noise: ReprojectionNoise | None = None,
+    iterations: int = 8,
+    inlier_px: float | jnp.ndarray = 3.0,
+) -> ReprojectionEstimate:
+    """Pose of the current frame from reference 3D points and current keypoints.
+
+    1. RANSAC-KU (``ransac_kabsch``) between ``P_ref`` and the current back-projections
+       (``uv`` at depth ``z``, where there is a reading): inliers and a first pose;
+    2. ``refine_pose_reprojection`` on those inliers (all valid points if RANSAC failed)
+       started from the KU pose and from ``prev`` (the last frame's pose, where ``prev_ok``),
+       keeping the better (planar PnP has two nearby minima near fronto-parallel);
+    3. inliers anew, in the image: every valid correspondence (with or without a depth
+       reading) whose reprojection residual is below ``inlier_px``; the fit once more on them.
+
+    Args:
+        key: PRNG key of RANSAC.
+        P_ref: (N, 3) reference points, metres (e.g. I_0's depth averaged over still frames).
+        uv: (N, 2) current keypoints, pixels. z: (N,) current depth at ``uv``, metres
+            (0/NaN = none). valid: (N,) bool, tracked correspondences.
+        intr: (4,) ``[fx, fy, cx, cy]``.
+        prev, prev_ok: an extra start and whether to use it.
+        num_hypotheses, threshold, lo_iterations: RANSAC-KU's (static H; threshold in metres).
+        min_inliers: fewest final inliers for ``ok``.
+        noise: the fit's noise model (``ReprojectionNoise.default()``).
+        iterations: Levenberg–Marquardt steps of each fit (static).
+        inlier_px: reprojection residual below which a correspondence is an inlier, pixels.
+
+    Returns:
+        ReprojectionEstimate; finite on every input.
+    """
+    from kpservo.geometry.ransac import ransac_kabsch
+
+    P_ref, uv, z = jnp.asarray(P_ref), jnp.asarray(uv), jnp.asarray(z)
+    valid = jnp.asarray(valid, bool)
+    n = P_ref.shape[0]
+    if P_ref.shape != (n, 3) or uv.shape != (n, 2) or z.shape != (n,) or valid.shape != (n,):
+        raise ValueError(
+            "P_ref must be (N, 3), uv (N, 2), z (N,), valid (N,); got "
+            f"{P_ref.shape}, {uv.shape}, {z.shape}, {valid.shape}"
+        )
+    dtype = jnp.result_type(P_ref.dtype, uv.dtype, jnp.float32)
+    intr = jnp.asarray(intr, dtype)[:4]
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    noise = ReprojectionNoise.default() if noise is None else noise
+    finite = (
+        jnp.all(jnp.isfinite(P_ref), 1) & jnp.all(jnp.isfinite(uv), 1) & (P_ref[:, 2] > _MIN_Z_M)
+    )
+    valid = valid & finite
+    has_z = valid & jnp.isfinite(z) & (z > 0)
+    zc = jnp.where(has_z, z, 0.0).astype(dtype)
+    uvc = jnp.where(valid[:, None], uv, 0.0).astype(dtype)
+    Pc = jnp.where(valid[:, None], P_ref, 0.0).astype(dtype)
+    Q = back_project_points(uvc, zc, fx, fy, cx, cy)
+
+    ku = ransac_kabsch(
+        key, Pc, Q, has_z, num_hypotheses=num_hypotheses, threshold=threshold,
+        lo_iterations=lo_iterations, min_inliers=min_inliers,
+    )  # fmt: skip
+    if prev is None:
+        prev, prev_ok = ku.pose, False
+    prev_ok = (
+        jnp.asarray(prev_ok, bool) & jnp.all(jnp.isfinite(prev.R)) & jnp.all(jnp.isfinite(prev.t))
+    )
+    second = Pose(
+        jnp.where(prev_ok, jnp.asarray(prev.R, dtype), ku.pose.R.astype(dtype)),
+        jnp.where(prev_ok, jnp.asarray(prev.t, dtype), ku.pose.t.astype(dtype)),
+    )
+    starts = Pose(
+        jnp.stack([ku.pose.R.astype(dtype), second.R]),
+        jnp.stack([ku.pose.t.astype(dtype), second.t]),
+    )
+    use1 = jnp.where(ku.ok, ku.inliers & has_z, valid)
+    fit = dict(noise=noise, iterations=iterations, min_points=4)
+    r1 = refine_pose_reprojection(Pc, uvc, zc, use1, intr, starts, **fit)
+
+    def residual_px(T: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:
+        X = jnp.matmul(Pc, T.R.T, precision=_HIGHEST) + T.t
+        front = X[:, 2] > _MIN_Z_M
+        uv_hat = project_points(X, fx, fy, cx, cy, z=jnp.where(front, X[:, 2], 1.0))
+        return jnp.linalg.norm(uv_hat - uvc, axis=1), front
+
+    r, front = residual_px(r1.pose)
+    inl = valid & front & (r < inlier_px)
+    r2 = refine_pose_reprojection(
+        Pc, uvc, zc, inl, intr, Pose(r1.pose.R[None], r1.pose.t[None]), **fit
+    )
+    r, front = residual_px(r2.pose)
+    inl = valid & front & (r < inlier_px)
+    num = jnp.sum(inl).astype(jnp.int32)
+    ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4))
+    R = jnp.where(ok, r2.pose.R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(ok, r2.pose.t, jnp.zeros(3, dtype))
+    inl = inl & ok
+    w = inl.astype(dtype)
+    rms_px = jnp.sqrt(jnp.sum(w * r**2) / jnp.maximum(jnp.sum(w), 1.0))
+    wz = w * has_z
+    d3 = jnp.sum((Q - (jnp.matmul(Pc, R.T, precision=_HIGHEST) + t)) ** 2, axis=1)
+    rms_m = jnp.sqrt(jnp.sum(wz * d3) / jnp.maximum(jnp.sum(wz), 1.0))
+    return ReprojectionEstimate(
+        Pose(R, t), inl, jnp.where(ok, num, 0), jnp.where(ok, rms_px, 0.0),
+        jnp.where(ok, rms_m, 0.0), ku.pose, ku.ok, r1.start, ok,
+    )  # fmt: skip

@@ -42,8 +42,16 @@ class WorldConf:
     dt_s: float = 0.1  # control interval
     substeps: int = 10  # physics steps per control interval
     depth_sigma_rel: float = 0.02  # depth noise σ/z (OAK-D-like 2 %)
-    depth_noise_kind: str = "iid"  # "iid" or "correlated" (stereo-like)
+    depth_noise_kind: str = "iid"  # "iid", "correlated" (stress) or "stereo" (OAK-D-like)
+    depth_corr_px: float = 8.0  # correlation length of the correlated/stereo fields, pixels
     depth_hole_rate: float = 0.0  # fraction of depth pixels with no reading
+    # the stereo kind (kpservo.sim.render.DepthNoise: model, defaults and their sources)
+    depth_disparity_sigma_px: float = 0.1  # σ_d, pixels
+    depth_baseline_m: float = 0.075  # stereo baseline (OAK-D Pro)
+    depth_static_fraction: float = 0.7  # share of the disparity variance fixed for the camera
+    depth_scale_bias: float = 0.005  # static relative depth-scale error
+    depth_flying_px: int = 3  # flying-pixel band at depth discontinuities, ± pixels
+    depth_subpixel_bits: int | None = None  # disparity quantisation bits (None: off)
 
     def build(self) -> TShapeConfig:
         if self.name != "tshape":

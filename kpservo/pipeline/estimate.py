@@ -1,8 +1,15 @@
-"""Per-frame relative pose from 3-D correspondences: RANSAC-KU (+ optional ray-aware refinement).
+"""Per-frame relative pose of the body: RANSAC-KU, then a refinement (by default on pixels).
 
-One jitted function serves identification (vmapped over frames) and the servo loop (one frame a
-step). Correspondence sets are padded to a fixed bucket size so that a changing number of
-tracked points (lost tracks, re-acquisition) does not trigger recompilation.
+``refine="reprojection"`` (the default) is ``geometry.reprojection.estimate_pose_reprojection``:
+RANSAC-KU for inliers and a start, then Levenberg–Marquardt on the reprojection error of the
+reference 3D points into the current keypoints, the current depth as a weak prior, started from
+the KU pose and the previous frame's pose. A stereo camera's depth error is correlated and
+largely static, so a per-frame 3-D fit inherits it; the pixels do not. ``"ray"`` (a
+covariance-weighted 3-D Gauss–Newton) and ``"none"`` (plain KU, the paper's) stay for ablations.
+
+One jitted function serves identification (a loop over frames, each started from the last) and
+the servo loop (one frame a step). Correspondence sets are padded to a fixed bucket size so that a
+changing number of tracked points (lost tracks, re-acquisition) does not trigger recompilation.
 """
 
 from __future__ import annotations
@@ -17,6 +24,9 @@ import numpy as np
 from kpservo.geometry import Pose, ransac_kabsch
 from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.geometry.refine import RayNoise, refine_pose_ray_aware
+from kpservo.geometry.reprojection import ReprojectionNoise, estimate_pose_reprojection
+
+REFINE_MODES = ("reprojection", "ray", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,24 +38,32 @@ class PoseEstimatorConfig:
         threshold_m: inlier threshold on the 3-D residual ‖Q − (R P + t)‖, metres (default
             and reason: ``geometry.ransac.DEFAULT_THRESHOLD_M``).
         min_inliers: fewer inliers than this make the estimate untrustworthy (``ok=False``).
-        refine: "ray" (covariance-weighted Gauss–Newton after RANSAC; see
-            kpservo.geometry.refine) or "none" (plain KU on the inliers, the paper's baseline).
+        refine: "reprojection" (the fit on pixels, module docstring), "ray"
+            (covariance-weighted 3-D Gauss–Newton after RANSAC; kpservo.geometry.refine) or
+            "none" (plain KU on the inliers, the paper's baseline).
         depth_sigma_rel: depth noise σ/z assumed by the ray-aware refinement.
-        pixel_sigma_px: keypoint noise σ assumed by the ray-aware refinement, pixels.
-        refine_iterations: Gauss–Newton steps of the refinement (each ~0.7 ms for 300 points
-            on this CPU; 3 reach most of the gain from a RANSAC start).
-        max_refine_deg: the refined pose is kept only if it turns the RANSAC pose by less
-            than this (and does not raise the plain inlier RMS by more than 25 %).
+        pixel_sigma_px: keypoint noise σ assumed by the refinements, pixels.
+        refine_iterations: Gauss–Newton / Levenberg–Marquardt steps of the refinement.
+        max_refine_deg: "ray": the refined pose is kept only if it turns the RANSAC pose by
+            less than this (and does not raise the plain inlier RMS by more than 25 %).
+        prior_sigma_rel: "reprojection": σ/z of the current depth as a prior (weak on purpose:
+            above the sensor's per-frame error, so the pixels decide).
+        cauchy_px: "reprojection": scale of the Cauchy kernel on the pixel residual, pixels.
+        inlier_px: "reprojection": a correspondence whose reprojection residual is below this
+            is an inlier, pixels.
     """
 
     num_hypotheses: int = 256
     threshold_m: float = DEFAULT_THRESHOLD_M
     min_inliers: int = 8
-    refine: str = "ray"
+    refine: str = "reprojection"
     depth_sigma_rel: float = 0.02
     pixel_sigma_px: float = 0.5
     max_refine_deg: float = 1.5
     refine_iterations: int = 8
+    prior_sigma_rel: float = 0.03
+    cauchy_px: float = 2.0
+    inlier_px: float = 3.0
 
     def __post_init__(self) -> None:
         if self.num_hypotheses < 1:
@@ -56,12 +74,15 @@ class PoseEstimatorConfig:
             raise ValueError(
                 f"min_inliers must be >= 3 (a pose needs 3 points), got {self.min_inliers}"
             )
-        if self.refine not in ("ray", "none"):
-            raise ValueError(f"refine must be 'ray' or 'none', got {self.refine!r}")
+        if self.refine not in REFINE_MODES:
+            raise ValueError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
         # "not x >= 0" (rather than "x < 0") also refuses NaN.
-        for name in ("depth_sigma_rel", "pixel_sigma_px", "max_refine_deg"):
+        for name in ("depth_sigma_rel", "max_refine_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("pixel_sigma_px", "prior_sigma_rel", "cauchy_px", "inlier_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.refine_iterations < 0:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
 
@@ -73,7 +94,8 @@ class PoseEstimate:
     Attributes:
         R: (3, 3), t: (3,) metres: p_k = R p_0 + t.
         inliers: (N,) bool over the given correspondences.
-        num_inliers: int. rms: inlier residual RMS, metres. ok: trustworthy.
+        num_inliers: int. rms: inlier 3-D residual RMS, metres. ok: trustworthy.
+        rms_px: inlier reprojection RMS, pixels ("reprojection" only; else NaN).
     """
 
     R: np.ndarray
@@ -82,6 +104,7 @@ class PoseEstimate:
     num_inliers: int
     rms: float
     ok: bool
+    rms_px: float = float("nan")
 
 
 def bucket_size(n: int, minimum: int = 64) -> int:
@@ -143,12 +166,26 @@ def _estimate(key, P0, P, valid, intr, cfg: PoseEstimatorConfig):
     return pose, res.inliers & ok, num, jnp.where(ok, res.rms, 0.0), ok
 
 
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _estimate_reprojection(key, P0, uv, z, valid, intr, prev_R, prev_t, prev_ok, cfg):
+    res = estimate_pose_reprojection(
+        key, P0, uv, z, valid, intr[:4], Pose(prev_R, prev_t), prev_ok,
+        num_hypotheses=cfg.num_hypotheses, threshold=cfg.threshold_m,
+        min_inliers=cfg.min_inliers, iterations=cfg.refine_iterations, inlier_px=cfg.inlier_px,
+        noise=ReprojectionNoise.default(cfg.pixel_sigma_px, cfg.prior_sigma_rel, cfg.cauchy_px),
+    )  # fmt: skip
+    return res.pose, res.inliers, res.num_inliers, res.rms_m, res.ok, res.rms_px
+
+
 class PoseEstimator:
-    """Jitted RANSAC-KU against fixed reference points, with padding to bucket sizes.
+    """Jitted pose estimation against reference points, with padding to bucket sizes.
+
+    With ``refine="reprojection"`` the estimator keeps the last trusted pose as a second start
+    of the next call (``reset`` forgets it; ``prev=`` overrides it for one call).
 
     Args:
         cfg: PoseEstimatorConfig.
-        intrinsics: (4,) [fx, fy, cx, cy] for the ray-aware refinement.
+        intrinsics: (4,) [fx, fy, cx, cy] of the camera the points come from.
         seed: base of the per-call JAX keys (call k uses fold_in(seed, k): reproducible).
     """
 
@@ -157,34 +194,105 @@ class PoseEstimator:
         self.intr = jnp.asarray(intrinsics, jnp.float32)
         self._key = jax.random.key(seed)
         self._calls = 0
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
 
-    def __call__(self, P0: np.ndarray, P: np.ndarray, valid: np.ndarray) -> PoseEstimate:
-        """P0, P: (N, 3) metres (reference / current), valid: (N,) bool -> PoseEstimate."""
+    def reset(self) -> None:
+        """Forget the last pose (a new sequence, a new reference)."""
+        self._prev = None
+
+    def __call__(
+        self,
+        P0: np.ndarray,
+        P: np.ndarray,
+        valid: np.ndarray,
+        uv: np.ndarray | None = None,
+        seen: np.ndarray | None = None,
+        prev: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> PoseEstimate:
+        """The pose of the current frame relative to the reference.
+
+        Args:
+            P0: (N, 3) reference points, metres. P: (N, 3) current back-projected points.
+            valid: (N,) bool, rows of P0 and P to use.
+            uv: (N, 2) current keypoints, pixels ("reprojection"; default: P projected).
+            seen: (N,) bool, keypoints tracked in the current frame, with or without a depth
+                reading ("reprojection": those without take part in the pixel fit; default
+                ``valid``).
+            prev: (R, t), a start for this call instead of the last trusted pose.
+        """
         P0 = np.asarray(P0, np.float32)
         P = np.asarray(P, np.float32)
-        valid = np.asarray(valid, bool) & np.all(np.isfinite(P), 1) & np.all(np.isfinite(P0), 1)
         n = P0.shape[0]
+        valid = np.asarray(valid, bool)
         if P.shape != (n, 3) or valid.shape != (n,):
             raise ValueError(f"P0 {P0.shape}, P {P.shape}, valid {valid.shape} do not match")
+        ok0 = np.all(np.isfinite(P0), 1)
+        valid = valid & np.all(np.isfinite(P), 1) & ok0
         size = bucket_size(n)
         key = jax.random.fold_in(self._key, self._calls)
         self._calls += 1
-        P0p = _pad(np.where(valid[:, None], P0, 0.0), size)
-        Pp = _pad(np.where(valid[:, None], P, 0.0), size)
-        vp = _pad(valid, size, False)
-        pose, inl, nin, rms, ok = _estimate(key, P0p, Pp, vp, self.intr, self.cfg)
+        if self.cfg.refine != "reprojection":
+            P0p = _pad(np.where(valid[:, None], P0, 0.0), size)
+            Pp = _pad(np.where(valid[:, None], P, 0.0), size)
+            vp = _pad(valid, size, False)
+            pose, inl, nin, rms, ok = _estimate(key, P0p, Pp, vp, self.intr, self.cfg)
+            R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+            return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
+        if uv is None:
+            fx, fy, cx, cy = (float(x) for x in np.asarray(self.intr)[:4])
+            zs = np.where(valid, P[:, 2], 1.0)
+            uv = np.stack([fx * P[:, 0] / zs + cx, fy * P[:, 1] / zs + cy], 1)
+        uv = np.asarray(uv, np.float32)
+        if uv.shape != (n, 2):
+            raise ValueError(f"uv must be ({n}, 2), got {uv.shape}")
+        seen = valid if seen is None else (np.asarray(seen, bool) | valid)
+        seen = seen & ok0 & np.all(np.isfinite(uv), 1)
+        z = np.where(valid, P[:, 2], 0.0).astype(np.float32)
+        prev = self._prev if prev is None else prev
+        prev_ok = prev is not None
+        pR, pt = prev if prev_ok else (np.eye(3), np.zeros(3))
+        out = _estimate_reprojection(
+            key, _pad(np.where(seen[:, None], P0, 0.0), size),
+            _pad(np.where(seen[:, None], uv, 0.0), size), _pad(z, size), _pad(seen, size, False),
+            self.intr, jnp.asarray(pR, jnp.float32), jnp.asarray(pt, jnp.float32),
+            jnp.asarray(prev_ok), self.cfg,
+        )  # fmt: skip
+        pose, inl, nin, rms, ok, rms_px = out
         R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
-        return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
+        if bool(ok):
+            self._prev = (R, t)
+        return PoseEstimate(
+            R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok), float(rms_px)
+        )
 
-    def batch(self, P0: np.ndarray, P: np.ndarray, valid: np.ndarray) -> list[PoseEstimate]:
-        """Frames in turn: P0 (N, 3), P (T, N, 3), valid (T, N) -> T estimates.
+    def batch(
+        self,
+        P0: np.ndarray,
+        P: np.ndarray,
+        valid: np.ndarray,
+        uv: np.ndarray | None = None,
+        seen: np.ndarray | None = None,
+    ) -> list[PoseEstimate]:
+        """Frames in turn, each started from the last: P0 (N, 3), P (T, N, 3), valid (T, N),
+        uv (T, N, 2) and seen (T, N) as in ``__call__`` -> T estimates.
 
         A loop over the single-frame kernel rather than a vmap: on a CPU the per-frame work is
-        small, and the loop reuses the servo loop's compiled function instead of compiling a
-        second, batched one (~10 s here). The batch engine (kpservo.batch) vmaps instead.
+        small, the loop reuses the servo loop's compiled function instead of compiling a
+        second, batched one (~10 s here), and each frame starts from the last frame's pose.
+        The batch engine (kpservo.batch) vmaps instead.
         """
         P = np.asarray(P, np.float32)
         valid = np.asarray(valid, bool)
         if P.ndim != 3 or valid.shape != P.shape[:2]:
             raise ValueError(f"P must be (T, N, 3) with valid (T, N), got {P.shape}, {valid.shape}")
-        return [self(P0, P[k], valid[k]) for k in range(P.shape[0])]
+        for name, x, tail in (("uv", uv, (2,)), ("seen", seen, ())):
+            if x is not None and np.shape(x) != P.shape[:2] + tail:
+                raise ValueError(f"{name} must be {P.shape[:2] + tail}, got {np.shape(x)}")
+        self.reset()
+        return [
+            self(
+                P0, P[k], valid[k],
+                None if uv is None else uv[k], None if seen is None else seen[k],
+            )
+            for k in range(P.shape[0])
+        ]  # fmt: skip

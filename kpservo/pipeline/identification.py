@@ -86,6 +86,13 @@ class IdentificationConfig:
             ``identify.configspace`` (``TRACKED_NOISE_FLOOR_R_RAD``: the batch engine's too).
         translation_origin: "pivot" (pivot-compensated translations) or "raw" (paper's KU t).
         robust_fit: fit M with a Huber loss (IRLS) instead of plain least squares.
+        still_frames: K, frames of the still body recorded before the excitation; I_0's depth
+            is their per-pixel mean (``average_still_frames``), the reference 3D points of every
+            pose. A stereo camera's per-frame depth jitter averages out over them (its static
+            error does not); 30 is about 3 s at 10 Hz. 1 = a single frame.
+        reference_passes: times the reference points' depth is re-measured through the
+            sequence's poses (``refine_reference_points``: the static error, fixed in image
+            coordinates, averages out as the body moves) and the poses estimated again. 0 = off.
         seed: base of the RANSAC keys.
     """
 
@@ -102,9 +109,15 @@ class IdentificationConfig:
     noise_floor_r_rad: float = TRACKED_NOISE_FLOOR_R_RAD
     translation_origin: str = "pivot"
     robust_fit: bool = False
+    still_frames: int = 30
+    reference_passes: int = 3
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.still_frames < 1:
+            raise ValueError(f"still_frames must be >= 1, got {self.still_frames}")
+        if self.reference_passes < 0:
+            raise ValueError(f"reference_passes must be >= 0, got {self.reference_passes}")
         if self.max_seeds < 3:
             raise ValueError(
                 f"max_seeds must be >= 3 (a pose needs 3 keypoints), got {self.max_seeds}"
@@ -277,23 +290,90 @@ def _from_arrays(data: dict[str, np.ndarray], header: dict) -> Identification:
 # ---- the stage ------------------------------------------------------------------------
 
 
+def refine_reference_points(
+    P0: np.ndarray,
+    valid0: np.ndarray,
+    P: np.ndarray,
+    valid: np.ndarray,
+    estimates: Sequence,
+    min_samples: int = 5,
+) -> np.ndarray:
+    """Re-measure the reference points' depth through the sequence's poses.
+
+    A stereo camera's depth error is largely fixed in image coordinates, so I_0's depth keeps
+    it however many still frames are averaged; but as the body moves, each of its points is
+    seen through other pixels. Point i of frame k, mapped back by that frame's pose
+    (X = Rₖᵀ (Pₖᵢ − tₖ)), is one more reading of the same body point; its depth along the
+    reference ray (the ray's parameter s with X ≈ s r, r = K⁻¹[u, v, 1], so s is a z-depth) is
+    one sample. The new depth is the median of those samples and I_0's own (needs
+    ``min_samples``); the point stays on its ray, as the pixel is the precise part.
+
+    P0: (N, 3) reference points; valid0: (N,); P: (T+1, N, 3) per-frame points; valid:
+    (T+1, N); estimates: T+1 PoseEstimates (frame 0 included; frames not ok are skipped).
+    -> (N, 3) float32 refined reference points (rows that are not valid0 unchanged).
+    """
+    P0 = np.asarray(P0, np.float64)
+    r = P0 / np.where(P0[:, 2:3] > 0, P0[:, 2:3], 1.0)  # rays with unit z
+    rr = np.sum(r * r, axis=1)
+    samples = [np.where(valid0, P0[:, 2], np.nan)]
+    for k, e in enumerate(estimates):
+        if k == 0 or not e.ok:
+            continue
+        X = (np.asarray(P[k], np.float64) - e.t) @ e.R  # Rᵀ (p − t), row-wise
+        s = np.sum(X * r, axis=1) / rr
+        samples.append(np.where(valid[k] & valid0 & (s > 0), s, np.nan))
+    S = np.stack(samples)
+    count = np.sum(np.isfinite(S), axis=0)
+    z = np.nanmedian(np.where(count[None] >= min_samples, S, 0.0), axis=0)
+    use = valid0 & (count >= min_samples) & np.isfinite(z)
+    out = np.where(use[:, None], r * z[:, None], P0)
+    return out.astype(np.float32)
+
+
+def average_still_frames(frames: Sequence[RGBDFrame], min_fraction: float = 0.5) -> RGBDFrame:
+    """K frames of a still scene -> one frame: the first's colour, the per-pixel mean depth.
+
+    A pixel keeps a reading where at least ``min_fraction`` of the frames have one (holes that
+    come and go are filled, a persistent hole stays 0). The frames must share size and camera.
+    """
+    if len(frames) == 0:
+        raise ValueError("average_still_frames needs at least one frame")
+    first = frames[0]
+    if len(frames) == 1:
+        return first
+    for f in frames[1:]:
+        if f.depth.shape != first.depth.shape or f.intrinsics != first.intrinsics:
+            raise ValueError("still frames differ in size or intrinsics")
+    D = np.stack([np.asarray(f.depth, np.float32) for f in frames])
+    has = np.isfinite(D) & (D > 0)
+    count = has.sum(0)
+    mean = np.where(has, D, 0.0).sum(0, dtype=np.float64) / np.maximum(count, 1)
+    depth = np.where(count >= max(1.0, min_fraction * len(frames)), mean, 0.0)
+    return dataclasses.replace(first, depth=depth.astype(np.float32))
+
+
 def record_excitation(
     source: RGBDSource,
     actuator: Actuator,
     commands: np.ndarray,
     dt: float,
     *,
+    still_frames: int = 1,
     progress: Callable[[int, int], None] | None = None,
     on_frame: Callable[[RGBDFrame, np.ndarray | None], None] | None = None,
 ) -> list[RGBDFrame]:
     """Capture I_0, then apply each command for dt and capture: T+1 frames for T commands.
 
-    The actuator is stopped at the end and on any error.
+    With ``still_frames`` K > 1, I_0 is ``average_still_frames`` of K captures of the still
+    body (the first one's colour and timestamp). The actuator is stopped at the end and on any
+    error.
     """
     commands = np.asarray(commands, np.float64)
     if commands.ndim != 2 or commands.shape[1] != actuator.num_inputs:
         raise ValueError(f"commands must be (T, {actuator.num_inputs}), got {commands.shape}")
-    frames = [source.capture()]
+    if still_frames < 1:
+        raise ValueError(f"still_frames must be >= 1, got {still_frames}")
+    frames = [average_still_frames([source.capture() for _ in range(int(still_frames))])]
     if on_frame:
         on_frame(frames[0], None)
     try:
@@ -375,7 +455,12 @@ def identify_from_frames(
         P[k], valid[k] = frame_points(f, moving.tracks[k], **cfg.depth.kwargs())
     valid &= moving.visible
     est = PoseEstimator(cfg.estimator, frames[0].intrinsics.as_array(), seed=cfg.seed)
-    ests = est.batch(P[0], P, valid & valid[0][None])
+    seen = moving.visible & valid[0][None]
+    ests = est.batch(P[0], P, valid & valid[0][None], uv=moving.tracks, seen=seen)
+    for _ in range(cfg.reference_passes):
+        # the reference depth, re-measured through every frame's pose (module docstring)
+        P[0] = refine_reference_points(P[0], valid[0], P, valid & valid[0][None], ests)
+        ests = est.batch(P[0], P, valid & valid[0][None], uv=moving.tracks, seen=seen)
     timings["pose_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -494,7 +579,11 @@ def run_identification(
 ) -> tuple[Identification, list[RGBDFrame]]:
     """Excite and record (``record_excitation``), then ``identify_from_frames``."""
     t0 = time.perf_counter()
-    frames = record_excitation(source, actuator, commands, dt, progress=progress, on_frame=on_frame)
+    cfg = cfg or IdentificationConfig()
+    frames = record_excitation(
+        source, actuator, commands, dt, still_frames=cfg.still_frames, progress=progress,
+        on_frame=on_frame,
+    )  # fmt: skip
     record_s = time.perf_counter() - t0
     ident = identify_from_frames(frames, commands, dt, cfg)
     ident.timings["record_s"] = record_s

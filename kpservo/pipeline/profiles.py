@@ -525,7 +525,7 @@ def record_profile_sequence(
     Seeds and I_0 features lie in the top face's silhouette eroded by ``edge_margin_px`` (as
     the pipeline keeps keypoints off the outline).
     """
-    from kpservo.sim.render import apply_depth_noise
+    from kpservo.sim.render import apply_depth_noise, static_depth_field
     from kpservo.vision.camera import sample_depth
 
     depth_kwargs = {"method": "median", "window": 5} if depth_kwargs is None else depth_kwargs
@@ -535,10 +535,11 @@ def record_profile_sequence(
     K = np.array([intr.fx, intr.fy, intr.cx, intr.cy])
     cfg = world.config
     noise = cfg.depth_noise()
+    static = static_depth_field(noise, (cfg.height, cfg.width), int(cfg.seed))
 
     def render():
         frame = world.capture(noisy=False)
-        return frame.rgb, frame.depth, apply_depth_noise(frame.depth, noise, rng)
+        return frame.rgb, frame.depth, apply_depth_noise(frame.depth, noise, rng, static)
 
     T0 = world.body_pose_cam()
     R0, t0 = np.asarray(T0.R, float), np.asarray(T0.t, float)

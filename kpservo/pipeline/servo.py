@@ -195,7 +195,7 @@ class Servo:
             return dense
         P0, v0 = frame_points(self.ident.reference, matches.kpts0, **self._ref_depth_kw)
         P1, v1 = frame_points(frame, matches.kpts1, **self._ref_depth_kw)
-        est = self.estimator(P0, P1, v0 & v1)
+        est = self.estimator(P0, P1, v0 & v1, uv=matches.kpts1, seen=v0)
         if not est.ok:
             return None
         keep = est.inliers
@@ -230,7 +230,7 @@ class Servo:
             aligner.anchor_max_move = 2.0
             uv, found = aligner.refine_against_reference(H2, frame.rgb)
         P1, v1 = frame_points(frame, uv, **self._ref_depth_kw)
-        est = self.estimator(P0, P1, v1 & found)
+        est = self.estimator(P0, P1, v1 & found, uv=uv, seen=found)
         if not est.ok or est.num_inliers < max(8, self.cfg.dense_min_inliers):
             return None
         keep = est.inliers
@@ -367,7 +367,7 @@ class _ConfigPolicy:
         self.reacquired, self.q_new = False, None
         uv, vis = self.tracker.step(frame.rgb)
         P, valid = frame_points(frame, uv, **self.servo._ref_depth_kw)
-        self.est = self.servo.estimator(self.P0, P, valid & vis)
+        self.est = self.servo.estimator(self.P0, P, valid & vis, uv=uv, seen=vis)
         if not self.est.ok:
             return "pose not ok", None
         self.q_new = self.servo.config_of(self.est)

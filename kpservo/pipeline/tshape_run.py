@@ -50,6 +50,50 @@ class TShapeRun:
     final_error: dict
     gt_final_error: dict | None
     timings: dict
+    ident_pose_error: dict | None = None  # per-frame errors (identification_pose_errors)
+
+
+def identification_pose_errors(
+    ident: Identification, true_poses: list, points_body: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The identification's per-frame pose error against the truth, split by the plane.
+
+    For frame k, the estimate (R_k, t_k) (reference -> frame k, camera coordinates) against the
+    true relative pose D_k = T_cam_B(k) ∘ T_cam_B(0)⁻¹: the error rotation R_k D_kᵀ as a
+    rotation vector, split into its component about the plane normal n (the body's z axis in
+    I_0) and the rest (tilt); the error of the displacement of the body's centroid,
+    (R_k ĉ + t_k − ĉ) − (D_k(c) − c), split into its in-plane part and the part along n, with
+    ĉ the centroid of the identification's reference points (the estimator's view of the body)
+    and c the true body point on ĉ's ray (where the ray meets the true top face, whose points
+    ``points_body`` are): an origin-free measure, in which a camera's depth-scale error s
+    scales the displacement by s (where the error at a fixed point would grow with the distance
+    of the camera's origin). Frames whose estimate is not ok are left out.
+    -> {"about_normal_deg", "tilt_deg", "in_plane_mm", "normal_mm"}: (K,) over frames k ≥ 1.
+    """
+    T0 = true_poses[0]
+    R0, t0 = np.asarray(T0.R, float), np.asarray(T0.t, float)
+    n = R0[:, 2]
+    c_hat = np.asarray(ident.P0, float)[np.asarray(ident.valid0, bool)].mean(0)
+    on_face = float(points_body[:, 2].mean()) * n + t0  # a point of the true top face
+    c = c_hat * float(n @ on_face) / float(n @ c_hat)
+    out = {k: [] for k in ("about_normal_deg", "tilt_deg", "in_plane_mm", "normal_mm")}
+    for k in range(1, len(true_poses)):
+        if not ident.pose_ok[k]:
+            continue
+        Rk, tk = np.asarray(true_poses[k].R, float), np.asarray(true_poses[k].t, float)
+        Dr = Rk @ R0.T
+        Dt = tk - Dr @ t0
+        Re = np.asarray(ident.rotations[k], float) @ Dr.T
+        r = np.asarray(so3.log_np(Re))
+        rn = float(r @ n)
+        moved = np.asarray(ident.rotations[k], float) @ c_hat + ident.translations[k] - c_hat
+        e = moved - (Dr @ c + Dt - c)
+        en = float(e @ n)
+        out["about_normal_deg"].append(abs(np.degrees(rn)))
+        out["tilt_deg"].append(np.degrees(np.linalg.norm(r - rn * n)))
+        out["in_plane_mm"].append(1e3 * np.linalg.norm(e - en * n))
+        out["normal_mm"].append(1e3 * abs(en))
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def draw_start_goal(
@@ -102,6 +146,7 @@ def run_tshape(
     explore_cfg = explore_cfg or ExploreConfig(dt_s=world_cfg.dt_s)
     scene_cfg = scene_cfg or SceneConfig()
     timings: dict[str, float] = {}
+    ident_err = None
     with TShapeWorld(world_cfg) as world:
         points_body = world.top_face_points(200, seed=1)
         world.reset(qpos=np.zeros(3))
@@ -111,8 +156,10 @@ def run_tshape(
             commands = explore(world_cfg.seed, world.joint_range, np.zeros(3), explore_cfg)
 
             counter = [0]
+            true_poses = []
 
             def on_frame(frame, u):
+                true_poses.append(world.body_pose_cam())
                 if logger is not None:
                     logger.frame("ident_step", counter[0], frame)
                 counter[0] += 1
@@ -122,6 +169,7 @@ def run_tshape(
                 progress=(lambda k, n: progress("identification", k, n)) if progress else None,
                 on_frame=on_frame,
             )  # fmt: skip
+            ident_err = identification_pose_errors(ident, true_poses, points_body)
         elif isinstance(identification, Identification):
             ident = identification
         else:
@@ -176,4 +224,4 @@ def run_tshape(
             )
             gt_final = dict(zip(("translation_m", "rotation_deg"), truth(), strict=True))
             timings["gt_servo_s"] = time.perf_counter() - t0
-    return TShapeRun(ident, result, gt, q_start, q_goal, final, gt_final, timings)
+    return TShapeRun(ident, result, gt, q_start, q_goal, final, gt_final, timings, ident_err)

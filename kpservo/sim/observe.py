@@ -21,9 +21,14 @@ a validity mask, modelling (in this order):
    scene model (the T's top-face plane where the hit lies inside the T outline, else the
    background plane through the body's bottom face), so an outlier takes the depth of the
    surface it jumped onto; then depth noise z (1 + depth_sigma_rel e), e ~ N(0, 1) mixing an
-   i.i.d. part and a spatially correlated part (stereo-like; a random-Fourier-feature field of
-   correlation length ``depth_corr_px``, Rahimi & Recht 2007), weight ``depth_corr_weight`` on
-   the variance;
+   i.i.d. part and a spatially correlated part (a random-Fourier-feature field of correlation
+   length ``depth_corr_px``, Rahimi & Recht 2007, redrawn every frame), weight
+   ``depth_corr_weight`` on the variance;
+7b. the stereo camera's error (pixel level: ``sim.render.DepthNoise`` kind "stereo"), where
+   ``depth_disparity_sigma_px`` > 0: in the disparity d = f b / z, d' = d + σ_d (√s e_static +
+   √(1 − s) e_frame) with e_static a field fixed in image coordinates for the run (its key is
+   carried in ``ObsState``) and e_frame one drawn every frame, both of correlation length
+   ``depth_stereo_corr_px``; z' = (1 + depth_scale_bias) f b / d';
 8. back-projection P = z K^-1 [u, v, 1].
 """
 
@@ -52,6 +57,12 @@ class TrackerProfile:
         dropout_rate: probability per point and frame of no report (i.i.d.).
         burst_start_rate: probability per frame that a visible point becomes occluded.
         burst_end_rate: probability per frame that an occluded point reappears.
+        depth_disparity_sigma_px: stereo σ_d of the depth read at a keypoint, pixels (0: no
+            stereo term).
+        depth_baseline_m: stereo baseline b, metres (f is the camera's fx).
+        depth_static_fraction: share of the stereo variance fixed in image coordinates.
+        depth_stereo_corr_px: correlation length of the stereo fields, pixels.
+        depth_scale_bias: static relative depth-scale error of the stereo camera.
         quantise: report integer pixels (static).
         num_fourier: random Fourier features of the correlated depth field (static).
     """
@@ -65,6 +76,11 @@ class TrackerProfile:
     dropout_rate: float = 0.0
     burst_start_rate: float = 0.0
     burst_end_rate: float = 0.2
+    depth_disparity_sigma_px: float = 0.0
+    depth_baseline_m: float = 0.075
+    depth_static_fraction: float = 0.7
+    depth_stereo_corr_px: float = 6.0
+    depth_scale_bias: float = 0.0
     quantise: bool = static_field(default=False)
     num_fourier: int = static_field(default=64)
 
@@ -105,14 +121,19 @@ class ObsState:
     Attributes:
         occluded: (N,) bool, inside an occlusion burst.
         outlier: (N,) bool, the last frame's report was an outlier (for evaluation only).
+        static_key: (2,) uint32 raw key of the camera's static depth field (fixed for a run).
     """
 
     occluded: jnp.ndarray
     outlier: jnp.ndarray
+    static_key: jnp.ndarray
 
     @staticmethod
-    def init(n: int) -> ObsState:
-        return ObsState(jnp.zeros(n, bool), jnp.zeros(n, bool))
+    def init(n: int, key: jax.Array | None = None) -> ObsState:
+        """Fresh state for N points; ``key`` draws the camera's static depth field (default:
+        one fixed key, the same camera for every world)."""
+        key = jax.random.key(0x57A7) if key is None else key
+        return ObsState(jnp.zeros(n, bool), jnp.zeros(n, bool), jax.random.key_data(key))
 
 
 def intrinsics_array(intr: Intrinsics | jnp.ndarray) -> jnp.ndarray:
@@ -196,6 +217,7 @@ def observe(
     scene = SceneGeometry.from_config() if scene is None else scene
     fx, fy, cx, cy, width, height = (intr[i] for i in range(6))
     k_burst, k_drop, k_pix, k_out, k_oang, k_orad, k_diid, k_dcor = jax.random.split(key, 8)
+    k_dst = jax.random.fold_in(k_dcor, 1)  # the stereo frame field (keeps the 8 keys above)
 
     # 1. Projection and geometric visibility.
     pc = body_points.astype(jnp.float32) @ T_cam_B.R.T + T_cam_B.t
@@ -239,6 +261,19 @@ def observe(
     w = jnp.clip(profile.depth_corr_weight, 0.0, 1.0)
     e = jnp.sqrt(1.0 - w) * e_iid + jnp.sqrt(w) * e_cor
     z_obs = z * (1.0 + profile.depth_sigma_rel * e)
+    # 7b. The stereo camera's disparity error (static field + per-frame field) and scale bias.
+    fb = fx * profile.depth_baseline_m
+    e_static = _correlated_field(
+        jax.random.wrap_key_data(state.static_key), uv, profile.depth_stereo_corr_px,
+        profile.num_fourier,
+    )  # fmt: skip
+    e_frame = _correlated_field(k_dst, uv, profile.depth_stereo_corr_px, profile.num_fourier)
+    s = jnp.clip(profile.depth_static_fraction, 0.0, 1.0)
+    d = fb / jnp.where(z_obs > 0, z_obs, 1.0)
+    d = d + profile.depth_disparity_sigma_px * (jnp.sqrt(s) * e_static + jnp.sqrt(1 - s) * e_frame)
+    z_st = (1.0 + profile.depth_scale_bias) * fb / jnp.where(d > 0, d, 1.0)
+    stereo = (profile.depth_disparity_sigma_px > 0) | (profile.depth_scale_bias != 0)
+    z_obs = jnp.where(stereo & (z_obs > 0), jnp.where(d > 0, z_st, 0.0), z_obs)
 
     valid = geometric & ~occluded & ~dropped & (z_obs > 0)
 
@@ -249,7 +284,7 @@ def observe(
         uv.astype(jnp.float32),
         P.astype(jnp.float32),
         valid,
-        ObsState(occluded=occluded, outlier=is_out & valid),
+        ObsState(occluded=occluded, outlier=is_out & valid, static_key=state.static_key),
     )
 
 

@@ -170,15 +170,49 @@ def load_texture_file(path: str | os.PathLike) -> bytes:
 class DepthNoise:
     """Depth-noise model applied to rendered metric depth (pixel level, NumPy).
 
+    Three kinds:
+
+    - ``"iid"``: ``z' = z (1 + sigma_rel e)``, e ~ N(0, 1) independent per pixel and frame.
+    - ``"correlated"``: the same with e a Gaussian-smoothed white field (length ``corr_px``,
+      renormalised to unit std), redrawn every frame. At the default 2 % this is a stress
+      model, far harsher than a stereo camera (σ_d ≈ 0.66 px in disparity terms).
+    - ``"stereo"``: an OAK-D-like active-stereo camera, in the disparity domain. With
+      d = f b / z the disparity (f = ``focal_px``, the camera's, b = ``baseline_m``),
+      d' = d + σ_d (√s e_static + √(1 − s) e_frame), z' = (1 + scale_bias) f b / d', so
+      σ_z = z² σ_d / (f b). e_static and e_frame are unit-std Gaussian-smoothed fields of
+      length ``corr_px``: e_static is drawn once for the camera (fixed in image coordinates,
+      the per-pixel bias of a still scene that no averaging removes), e_frame anew each frame.
+      Then optional subpixel quantisation of d' (``subpixel_bits`` fractional bits), flying
+      pixels (within ``flying_px`` of a depth discontinuity larger than ``edge_jump_rel`` z,
+      a fraction ``flying_fraction`` of the pixels takes a random blend of the nearest
+      foreground and background depth) and hole blobs.
+
+    Defaults of the stereo kind and their sources: b = 7.5 cm (OAK-D Pro datasheet);
+    σ_d = 0.1 px (subpixel disparity noise of SGBM-class matchers on textured surfaces,
+    0.05–0.1 px; at 640×400, f ≈ 441 px, this is σ_z ≈ 3 mm at 1 m); corr_px = 6 (census
+    window 5×5–7×9 and a 3×3–7×7 median filter of the OAK-D pipeline, depthai docs); 70 %
+    static / 30 % per frame (on comparable active-stereo cameras the mean of many still frames
+    stays near the single-frame error); scale bias 0.5 % (inside Luxonis' "below 2 % absolute
+    error below 4 m" for a median device); flying-pixel band ±3 px (half a census window);
+    holes 5 % (left–right check and texture failures). Quantisation is off by default
+    (depthai's subpixel mode gives 3–5 fractional bits: 1/8 px is below σ_d).
+
     Attributes:
-        sigma_rel: standard deviation as a fraction of z (0.02 = 2 %, the OAK-D figure the
-            paper quotes); 0 turns noise off.
-        kind: "iid" (independent per pixel) or "correlated" (stereo-like: a Gaussian-smoothed
-            white field, renormalised to unit std, so neighbouring pixels share their error).
-        corr_px: smoothing length (Gaussian sigma, pixels) of the correlated field.
+        sigma_rel: iid/correlated: std as a fraction of z; 0 turns noise off.
+        kind: "iid", "correlated" or "stereo".
+        corr_px: correlated/stereo: smoothing length (Gaussian sigma) of the fields, pixels.
         hole_rate: fraction of pixels without a reading (set to 0), drawn as blobs of
             ``hole_px`` radius (stereo holes come in patches, not single pixels).
         hole_px: typical hole radius, pixels.
+        disparity_sigma_px: stereo: σ_d, pixels.
+        baseline_m: stereo: b, metres.
+        focal_px: stereo: f of the depth camera, pixels (the world fills in its camera's).
+        static_fraction: stereo: share s of the disparity variance fixed for the camera.
+        scale_bias: stereo: static relative depth-scale error.
+        flying_px: stereo: half-width of the flying-pixel band, pixels (0 = none).
+        flying_fraction: stereo: share of the band's pixels that fly.
+        edge_jump_rel: stereo: a depth discontinuity is a 3×3 depth range above this × z.
+        subpixel_bits: stereo: fractional bits of the disparity (None: not quantised).
     """
 
     sigma_rel: float = 0.02
@@ -186,37 +220,146 @@ class DepthNoise:
     corr_px: float = 8.0
     hole_rate: float = 0.0
     hole_px: float = 3.0
+    disparity_sigma_px: float = 0.1
+    baseline_m: float = 0.075
+    focal_px: float = 0.0
+    static_fraction: float = 0.7
+    scale_bias: float = 0.005
+    flying_px: int = 3
+    flying_fraction: float = 0.5
+    edge_jump_rel: float = 0.01
+    subpixel_bits: int | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in ("iid", "correlated"):
-            raise ValueError(f"DepthNoise.kind must be 'iid' or 'correlated', got {self.kind!r}")
+        def bad(name, why):
+            raise ValueError(f"DepthNoise.{name}={getattr(self, name)!r}: {why}")
+
+        if self.kind not in KINDS:
+            raise ValueError(f"DepthNoise.kind must be one of {KINDS}, got {self.kind!r}")
+        # "not x >= 0" (rather than "x < 0") also refuses NaN.
         if not (self.sigma_rel >= 0):
             raise ValueError(f"DepthNoise.sigma_rel must be >= 0, got {self.sigma_rel}")
         if not (0 <= self.hole_rate < 1):
             raise ValueError(f"DepthNoise.hole_rate must be in [0, 1), got {self.hole_rate}")
-        if self.kind == "correlated" and not self.corr_px > 0:
+        if self.kind in ("correlated", "stereo") and not self.corr_px > 0:
             raise ValueError(f"DepthNoise.corr_px must be > 0, got {self.corr_px}")
+        if self.kind != "stereo":
+            return
+        if not self.disparity_sigma_px >= 0:
+            bad("disparity_sigma_px", "must be >= 0")
+        if not (self.baseline_m > 0 and self.focal_px > 0):
+            bad("focal_px", f"stereo needs baseline_m ({self.baseline_m}) and focal_px > 0")
+        for name in ("static_fraction", "flying_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                bad(name, "must lie in [0, 1]")
+        if not -0.5 < self.scale_bias < 0.5:
+            bad("scale_bias", "must lie in (-0.5, 0.5)")
+        if not (isinstance(self.flying_px, int) and self.flying_px >= 0):
+            bad("flying_px", "must be an int >= 0")
+        if not self.edge_jump_rel > 0:
+            bad("edge_jump_rel", "must be > 0")
+        if self.subpixel_bits is not None and not 0 <= self.subpixel_bits <= 8:
+            bad("subpixel_bits", "must be None or in [0, 8]")
+
+    @property
+    def stereo_sigma_z_rel_at_1m(self) -> float:
+        """σ_z / z of the stereo kind at 1 m (σ_d / (f b)): for comparing with ``sigma_rel``."""
+        return self.disparity_sigma_px / (self.focal_px * self.baseline_m)
 
 
-def apply_depth_noise(depth: np.ndarray, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
+KINDS = ("iid", "correlated", "stereo")
+
+
+def smooth_field(shape: tuple[int, int], length_px: float, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) float32 zero-mean, unit-std Gaussian-smoothed white field of length ``length_px``."""
+    e = rng.standard_normal(shape, dtype=np.float32)
+    e = cv2.GaussianBlur(e, (0, 0), float(length_px), borderType=cv2.BORDER_REFLECT)
+    return e / max(float(e.std()), 1e-12)
+
+
+def static_depth_field(
+    noise: DepthNoise, shape: tuple[int, int], seed: int | np.random.Generator
+) -> np.ndarray | None:
+    """The stereo kind's static disparity field e_static (H, W) of one camera (None for the
+    other kinds): draw it once per world, from its own seed, and pass it to every frame."""
+    if noise.kind != "stereo":
+        return None
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng([seed, 0x57A7])
+    return smooth_field(shape, noise.corr_px, rng)
+
+
+def _holes(out: np.ndarray, noise: DepthNoise, rng: np.random.Generator) -> None:
+    # Blob holes: threshold a smoothed field at the quantile that gives hole_rate.
+    h, w = out.shape
+    f = cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), noise.hole_px)
+    out[f > np.quantile(f, 1.0 - noise.hole_rate)] = 0.0
+
+
+def _stereo(
+    z: np.ndarray, noise: DepthNoise, rng: np.random.Generator, static: np.ndarray | None
+) -> np.ndarray:
+    h, w = z.shape
+    has = z > 0
+    fb = np.float32(noise.focal_px * noise.baseline_m)
+    d0 = np.where(has, fb / np.where(has, z, 1.0), 0.0).astype(np.float32)
+    d = d0
+    if noise.disparity_sigma_px > 0:
+        if static is None:
+            raise ValueError("the stereo depth model needs the camera's static field")
+        if static.shape != (h, w):
+            raise ValueError(f"static field {static.shape} does not match depth {(h, w)}")
+        s = np.float32(noise.static_fraction)
+        e = np.sqrt(s) * static + np.sqrt(1 - s) * smooth_field((h, w), noise.corr_px, rng)
+        d = d + np.float32(noise.disparity_sigma_px) * e
+    if noise.subpixel_bits is not None:
+        q = np.float32(2**noise.subpixel_bits)
+        d = np.round(d * q) / q
+    ok = has & (d > 0)
+    # z' = (1 + bias) f b / d', written as z d / d' so that a silent model returns z exactly
+    ratio = np.where(ok, d0 / np.where(ok, d, 1.0), 0.0)
+    out = np.float32(1 + noise.scale_bias) * z * ratio
+    if noise.flying_px > 0 and noise.flying_fraction > 0:
+        k3 = np.ones((3, 3), np.uint8)
+        zf = np.where(has, z, 0.0).astype(np.float32)
+        zbig = np.where(has, z, np.float32(np.inf)).astype(np.float32)
+        edge = has & (cv2.dilate(zf, k3) - cv2.erode(zbig, k3) > noise.edge_jump_rel * z)
+        if edge.any():
+            r = int(noise.flying_px)
+            kb = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+            band = cv2.dilate(edge.astype(np.uint8), kb).astype(bool) & ok
+            zmax, zmin = cv2.dilate(zf, kb), cv2.erode(zbig, kb)
+            fly = band & (rng.random((h, w), dtype=np.float32) < noise.flying_fraction)
+            a = rng.random((h, w), dtype=np.float32)
+            out = np.where(fly, a * zmin + (1 - a) * zmax, out)
+    return out.astype(np.float32)
+
+
+def apply_depth_noise(
+    depth: np.ndarray,
+    noise: DepthNoise,
+    rng: np.random.Generator,
+    static: np.ndarray | None = None,
+) -> np.ndarray:
     """depth: (H, W) float32 metres (0 = no reading) -> noisy copy, (H, W) float32.
 
-    ``z' = z (1 + sigma_rel * e)`` with e ~ N(0, 1) i.i.d. or spatially correlated; holes set
-    to 0. Pixels without a reading stay 0.
+    iid/correlated: ``z' = z (1 + sigma_rel * e)``; stereo: the disparity-domain model of
+    ``DepthNoise`` (``static``: the camera's field from ``static_depth_field``). Holes set to
+    0; pixels without a reading stay 0.
     """
     z = np.asarray(depth, dtype=np.float32)
     h, w = z.shape
-    out = z.copy()
-    if noise.sigma_rel > 0:
-        e = rng.standard_normal((h, w), dtype=np.float32)
-        if noise.kind == "correlated":
-            e = cv2.GaussianBlur(e, (0, 0), noise.corr_px, borderType=cv2.BORDER_REFLECT)
-            e /= max(float(e.std()), 1e-12)
-        out = z * (1.0 + np.float32(noise.sigma_rel) * e)
+    if noise.kind == "stereo":
+        out = _stereo(z, noise, rng, static)
+    else:
+        out = z.copy()
+        if noise.sigma_rel > 0:
+            e = rng.standard_normal((h, w), dtype=np.float32)
+            if noise.kind == "correlated":
+                e = cv2.GaussianBlur(e, (0, 0), noise.corr_px, borderType=cv2.BORDER_REFLECT)
+                e /= max(float(e.std()), 1e-12)
+            out = z * (1.0 + np.float32(noise.sigma_rel) * e)
     if noise.hole_rate > 0:
-        # Blob holes: threshold a smoothed field at the quantile that gives hole_rate.
-        f = cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), noise.hole_px)
-        out[f > np.quantile(f, 1.0 - noise.hole_rate)] = 0.0
+        _holes(out, noise, rng)
     out[~(z > 0)] = 0.0
     return out.astype(np.float32)
 
@@ -376,6 +519,7 @@ class RenderedWorld:
         self.body_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
         self._renderer = None
         self._noise = self.config.depth_noise()
+        self._depth_static = None  # the stereo model's static field, drawn at the first frame
 
     def _render_frame(self, timestamp: float, noisy: bool) -> RGBDFrame:
         """RGB and metric z-depth now (the world's depth noise unless ``noisy`` is False)."""
@@ -383,7 +527,10 @@ class RenderedWorld:
             self._renderer = RGBDRenderer(self.model, self.config.width, self.config.height)
         rgb, depth = self._renderer.render(self.data, self.camera_id)
         if noisy:
-            depth = apply_depth_noise(depth, self._noise, self._rng)
+            if self._depth_static is None:
+                seed = int(getattr(self.config, "seed", 0))
+                self._depth_static = static_depth_field(self._noise, depth.shape, seed)
+            depth = apply_depth_noise(depth, self._noise, self._rng, self._depth_static)
         frame = RGBDFrame(rgb, depth, self._intrinsics, timestamp, self._frame_index)
         self._frame_index += 1
         return frame

@@ -92,9 +92,16 @@ class TShapeConfig:
     antialias_samples: int = 4  # MSAA samples of the RGB image
     # --- depth sensor -------------------------------------------------------------------------
     depth_sigma_rel: float = 0.02  # depth noise std as a fraction of z (OAK-D: 2 %)
-    depth_noise_kind: str = "iid"  # "iid" or "correlated" (stereo-like smooth field)
-    depth_corr_px: float = 8.0  # correlation length of the correlated field, pixels
+    depth_noise_kind: str = "iid"  # "iid", "correlated" (stress) or "stereo" (OAK-D-like)
+    depth_corr_px: float = 8.0  # correlation length of the correlated/stereo fields, pixels
     depth_hole_rate: float = 0.0  # fraction of depth pixels with no reading (blobs)
+    # the stereo kind (sim.render.DepthNoise: model, defaults and their sources)
+    depth_disparity_sigma_px: float = 0.1  # σ_d, pixels
+    depth_baseline_m: float = 0.075  # stereo baseline (OAK-D Pro)
+    depth_static_fraction: float = 0.7  # share of the disparity variance fixed for the camera
+    depth_scale_bias: float = 0.005  # static relative depth-scale error
+    depth_flying_px: int = 3  # flying-pixel band at depth discontinuities, ± pixels
+    depth_subpixel_bits: int | None = None  # disparity quantisation (None: off)
 
     def __post_init__(self) -> None:
         def bad(name, value, why):
@@ -154,6 +161,13 @@ class TShapeConfig:
             kind=self.depth_noise_kind,
             corr_px=self.depth_corr_px,
             hole_rate=self.depth_hole_rate,
+            disparity_sigma_px=self.depth_disparity_sigma_px,
+            baseline_m=self.depth_baseline_m,
+            focal_px=self.intrinsics().fx,
+            static_fraction=self.depth_static_fraction,
+            scale_bias=self.depth_scale_bias,
+            flying_px=self.depth_flying_px,
+            subpixel_bits=self.depth_subpixel_bits,
         )
 
     def plane_angles_rad(self) -> tuple[float, float, float]:

@@ -180,7 +180,9 @@ def test_quantise_and_vmap_over_worlds_and_profiles():
     assert bool(valid.all())
     # vmap over profiles (a sweep cell): pixel sigma as a batched leaf.
     profiles = dataclasses.replace(p, pixel_sigma_px=jnp.array([0.1, 1.0, 3.0]), quantise=False)
-    axes = TrackerProfile(0, None, None, None, None, None, None, None, None, quantise=False)
+    n_leaves = len(jax.tree.leaves(profiles))
+    axes = jax.tree.unflatten(jax.tree.structure(profiles), [None] * n_leaves)
+    axes = dataclasses.replace(axes, pixel_sigma_px=0)
     uvp, _, _, _ = jax.jit(jax.vmap(observe, in_axes=(None, axes, None, None, None, None)))(
         keys[0], profiles, Ts[0], pts, INTR_A, ObsState.init(64)
     )
