@@ -1,7 +1,8 @@
 """Measure the keypoint-level tracker profiles from the real trackers and matchers.
 
-Renders T-shape excitation sequences with ground truth (TShapeWorld, the pipeline's world:
-fovy 35°, slides ±8 cm, hinge ±120°, 2 % i.i.d. depth noise; plane orientation drawn per seed),
+Renders T-shape excitation sequences with ground truth (TShapeWorld, the pipeline's world
+``--world``, default conf/world/tshape_oakd.yaml, the stereo depth camera; plane orientation
+drawn per seed),
 runs every method on them and scores each report against the true projection of its body point
 (kpservo.pipeline.profiles). Writes conf/profile/<name>.yaml (TrackerProfile fields with a
 comment header: command, date, sample counts) and results/tracker_profiles.json.
@@ -18,6 +19,7 @@ xfeat_rotref (XFeat inside RotRefMatcher, 12 references). Matchers are scored ev
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import platform
@@ -65,6 +67,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--world", default="tshape_oakd", help="a conf/world/ config (the depth)")
     ap.add_argument("--seeds", type=int, default=3, help="sequences (plane orientations)")
     ap.add_argument("--first-seed", type=int, default=100)
     ap.add_argument("--frames", type=int, default=60, help="excitation steps per sequence")
@@ -83,15 +86,16 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)  # shared 2-core machine: XFeat gains little from more
+    from kpservo.pipeline.appconfig import world_config
     from kpservo.sim.explore import ExploreConfig, explore
-    from kpservo.sim.tshape import TShapeConfig, TShapeWorld
+    from kpservo.sim.tshape import TShapeWorld
 
     records: dict[str, list] = {m: [] for m in methods}
     timing: dict[str, float] = {m: 0.0 for m in methods}
     t_start = time.perf_counter()
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     for seed in seeds:
-        cfg = TShapeConfig(seed=seed, fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
+        cfg = world_config(args.world, seed=seed)
         with TShapeWorld(cfg) as world:
             commands = explore(seed, world.joint_range, np.zeros(3),
                                ExploreConfig(steps=args.frames, dt_s=cfg.dt_s))  # fmt: skip
@@ -110,28 +114,30 @@ def main() -> None:
         "date": today,
         "seeds": seeds,
         "frames_per_sequence": args.frames,
-        "world": {
-            "fovy_deg": 35.0,
-            "slide_range_m": 0.08,
-            "hinge_range_deg": 120.0,
-            "depth_sigma_rel": 0.02,
-            "depth_noise_kind": "iid",
-        },  # fmt: skip
+        "world": {"name": args.world, **dataclasses.asdict(world_config(args.world))},
         "depth_sampling": {"method": "median", "window": 5},
         "outlier_px": args.outlier_px,
         "machine": {"processor": platform.processor(), "machine": platform.machine()},
         "profiles": {},
     }
     args.conf_dir.mkdir(parents=True, exist_ok=True)
+    noise = world_config(args.world).depth_noise()
+    stereo = (noise.focal_px, noise.baseline_m, noise.corr_px) if noise.kind == "stereo" else None
+    depth_words = (
+        f"stereo depth, sigma_d {noise.disparity_sigma_px:g} px, {noise.corr_px:g} px, "
+        f"{100 * noise.static_fraction:.0f} % static, bias {100 * noise.scale_bias:g} %, "
+        f"holes {100 * noise.hole_rate:g} %"
+        if stereo else f"{100 * noise.sigma_rel:g} % {noise.kind} depth noise"
+    )  # fmt: skip
     rows = []
     for m in methods:
-        est = profiles.estimate_profile(records[m], outlier_px=args.outlier_px)
+        est = profiles.estimate_profile(records[m], outlier_px=args.outlier_px, stereo=stereo)
         st = est.stats
         header = [
             f'Tracker profile "{m}", measured (not guessed) against rendered ground truth.',
             f"command: {cmd.strip()}",
-            f"date: {today}; T-shape world, fovy 35 deg, slides +-8 cm, hinge +-120 deg, "
-            "2 % iid depth noise, 5x5 median depth sampling",
+            f"date: {today}; T-shape world conf/world/{args.world}.yaml ({depth_words}), "
+            "5x5 median depth sampling",
             f"samples: {st['num_sequences']} sequences (seeds {seeds[0]}..{seeds[-1]}), "
             f"{st['num_scored_frames']} scored frames (every {st['stride_steps']} steps), "
             f"{st['num_point_frames_in_view']} point-frames in view, {st['num_reports']} reports "
@@ -149,15 +155,16 @@ def main() -> None:
         rows.append(
             f"| {m} | {p['pixel_sigma_px']:.3f} | {p['outlier_rate']:.4f} | "
             f"{p['dropout_rate']:.4f} | {p['burst_start_rate']:.4f} | {p['burst_end_rate']:.3f} | "
-            f"{p['depth_sigma_rel']:.4f} | {st['mean_reports_per_frame']:.0f} | "
+            f"{p['depth_sigma_rel']:.4f} | {p['depth_disparity_sigma_px']:.3f} | "
+            f"{p['depth_static_fraction']:.2f} | {st['mean_reports_per_frame']:.0f} | "
             f"{st['num_reports']} | {timing[m]:.0f} |"
         )
     summary["wall_s"] = time.perf_counter() - t_start
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(summary, indent=2))
-    print("| method | σ px | outliers | dropout | burst start | burst end | depth σ/z | "
-          "reports/frame | reports | s |")  # fmt: skip
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| method | σ px | outliers | dropout | burst start | burst end | depth σ/z | σ_d px | "
+          "static | reports/frame | reports | s |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     print("\n".join(rows))
     print(f"wrote {args.out} and {len(methods)} profiles in {args.conf_dir}")
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kpservo.pipeline.appconfig import world_config
 from kpservo.pipeline.estimate import REFINE_MODES, PoseEstimatorConfig
 from kpservo.pipeline.identification import (
     IdentificationConfig,
@@ -38,8 +39,6 @@ KEYS = ("about_normal_deg", "tilt_deg", "in_plane_mm")
 
 
 def main() -> None:
-    from servo_seeds import world_config  # the same reading of conf/world/
-
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -60,7 +59,7 @@ def main() -> None:
     t_start = time.perf_counter()
     for wname in [w for w in args.worlds.split(",") if w]:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            wc = world_config(wname, seed)
+            wc = world_config(wname, seed=seed)
             with TShapeWorld(wc) as world:
                 pts = world.top_face_points(200, seed=1)
                 world.reset(qpos=np.zeros(3))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kpservo.pipeline.appconfig import WorldConf  # noqa: E402
+from kpservo.pipeline.appconfig import world_config  # noqa: E402
 from kpservo.pipeline.estimate import REFINE_MODES, PoseEstimatorConfig  # noqa: E402
 from kpservo.pipeline.identification import IdentificationConfig  # noqa: E402
 from kpservo.pipeline.servo import ServoConfig  # noqa: E402
@@ -30,19 +30,6 @@ from kpservo.pipeline.tshape_run import run_tshape  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ERROR_KEYS = ("about_normal_deg", "tilt_deg", "in_plane_mm", "normal_mm")
-
-
-def world_config(name: str, seed: int):
-    """conf/world/<name>.yaml over WorldConf's defaults, with ``seed`` -> TShapeConfig."""
-    from omegaconf import OmegaConf
-
-    path = REPO / "conf" / "world" / f"{name}.yaml"
-    if not path.is_file():
-        raise SystemExit(f"no world config {path}")
-    merged = OmegaConf.merge(OmegaConf.structured(WorldConf), OmegaConf.load(path))
-    conf = WorldConf(**OmegaConf.to_container(merged))
-    conf.seed = seed
-    return conf.build()
 
 
 def error_table(pooled: dict[str, list[float]]) -> dict[str, dict[str, float]]:
@@ -71,7 +58,7 @@ def main() -> None:
     rows = []
     pooled = {k: [] for k in ERROR_KEYS}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        world = world_config(args.world, seed)
+        world = world_config(args.world, seed=seed)
         est = PoseEstimatorConfig(refine=args.refine)
         t0 = time.perf_counter()
         try:

@@ -42,6 +42,11 @@ from kpservo.batch.state import IdentResult, ServoCarry, ServoMetrics, ServoProb
 from kpservo.control import make_pd_controller, pd_init, pd_step
 from kpservo.geometry import Pose, so3
 from kpservo.geometry.ransac import ransac_kabsch
+from kpservo.geometry.reprojection import (
+    ReprojectionNoise,
+    estimate_pose_reprojection,
+    ray_depth_samples,
+)
 from kpservo.identify import CONFIG_DIM, ConfigSpace, discover_config_space, fit_input_map_masked
 from kpservo.identify.configspace import TRACKED_NOISE_FLOOR_R_RAD
 from kpservo.sim import observe
@@ -62,18 +67,21 @@ class Observer:
         self.intr = jnp.asarray([fx, fy, cx, cy, c.width, c.height], jnp.float32)
         self.scene = observe.SceneGeometry.from_config(c)
 
-    def init(self, n: int) -> observe.ObsState:
-        return observe.ObsState.init(n)
+    def init(self, n: int, key: jax.Array | None = None) -> observe.ObsState:
+        """Fresh observation state; ``key`` draws the camera's static depth field."""
+        return observe.ObsState.init(n, key)
 
     def sample_points(self, key: jax.Array, n: int) -> jnp.ndarray:
         return observe.sample_top_face(key, n, self.scene)
 
     def __call__(self, key, profile, T_cam_B: Pose, body_points, state):
         """-> (P (N, 3) metres, valid (N,) bool, state)."""
-        _, P_cam, valid, state = observe.observe(
-            key, profile, T_cam_B, body_points, self.intr, state, self.scene
-        )
+        _, P_cam, valid, state = self.full(key, profile, T_cam_B, body_points, state)
         return P_cam, valid, state
+
+    def full(self, key, profile, T_cam_B: Pose, body_points, state):
+        """-> (uv (N, 2) pixels, P (N, 3) metres, valid (N,) bool, state)."""
+        return observe.observe(key, profile, T_cam_B, body_points, self.intr, state, self.scene)
 
 
 def _angle_between_lines_deg(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
@@ -133,6 +141,29 @@ class WorldKernels:
             min_inliers=cfg.ransac_min_inliers,
         )
 
+    def estimate(self, key, P0, valid0, obs, threshold, prev: Pose, prev_ok):
+        """One frame's pose against the reference, by ``config.estimator``.
+
+        P0, valid0: the reference points; obs: (uv, P, valid) of the frame; prev, prev_ok: the
+        last trusted pose (a start of the reprojection fit). -> (Pose, ok, num_inliers).
+        """
+        cfg = self.config
+        uv, P, valid = obs
+        if cfg.estimator == "ku":
+            res = self.ransac(key, P0, P, valid0 & valid, threshold)
+            return res.pose, res.ok, res.num_inliers
+        noise = ReprojectionNoise.default(
+            cfg.pixel_sigma_px, cfg.reprojection_prior_sigma_rel, cfg.reprojection_cauchy_px
+        )
+        res = estimate_pose_reprojection(
+            key, P0, uv, P[:, 2], valid0 & valid, self.observer.intr[:4], prev, prev_ok,
+            num_hypotheses=cfg.num_hypotheses, threshold=threshold,
+            lo_iterations=cfg.ransac_lo_iterations, min_inliers=cfg.ransac_min_inliers,
+            noise=noise, iterations=cfg.reprojection_iterations,
+            inlier_px=cfg.reprojection_inlier_px,
+        )  # fmt: skip
+        return res.pose, res.ok, res.num_inliers
+
     def _embed_u(self, u3: jnp.ndarray) -> jnp.ndarray:
         """Actuator commands (..., 3) -> the masked layout (..., 6)."""
         out = jnp.zeros(u3.shape[:-1] + (CONFIG_DIM,), u3.dtype)
@@ -146,9 +177,22 @@ class WorldKernels:
         state = self.world.reset(k_world)
         pts = self.observer.sample_points(k_pts, cfg.num_keypoints)
         T_cam_B0 = self.world.body_pose_cam(state)
-        P0, valid0, obs_state = self.observer(
-            k_obs0, params.profile, T_cam_B0, pts, self.observer.init(cfg.num_keypoints)
-        )
+        if cfg.reference_frames == 1:
+            P0, valid0, obs_state = self.observer(
+                k_obs0, params.profile, T_cam_B0, pts, self.observer.init(cfg.num_keypoints)
+            )
+        else:
+            # I_0 as the pixel pipeline records it: the mean of K observations of the still
+            # body (one camera: one static depth field; the per-frame parts average out).
+            init = self.observer.init(cfg.num_keypoints, jax.random.fold_in(k_obs0, 1))
+            Ps, vs, states = jax.vmap(
+                lambda k: self.observer(k, params.profile, T_cam_B0, pts, init)
+            )(jax.random.split(k_obs0, cfg.reference_frames))
+            count = jnp.sum(vs, axis=0)
+            P0 = jnp.sum(jnp.where(vs[..., None], Ps, 0.0), axis=0) / jnp.maximum(count, 1)[:, None]
+            valid0 = count >= max(1, cfg.reference_frames // 2)
+            P0 = jnp.where(valid0[:, None], P0, 0.0)
+            obs_state = jax.tree.map(lambda x: x[0], states)
         fields = dict(
             T_cam_W=state.T_cam_W, body_points=pts, q0=state.data.qpos, P0=P0, valid0=valid0
         )
@@ -161,22 +205,43 @@ class WorldKernels:
         pts, P0, valid0 = (ref.fields[k] for k in ("body_points", "P0", "valid0"))
         q0, T_cam_W = ref.fields["q0"], ref.fields["T_cam_W"]
         u_seq = explore_jax(ref.k_explore, self.joint_range, q0, self.explore_config)  # (T, 3)
+        eye = Pose(jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32))
 
-        def body(carry, u):
-            # The loop key rides in the carry and is split every step (keys as scan xs trip
-            # jax.debug_key_reuse under vmap, a false positive of the checker).
-            state, obs_state, k = carry
-            k, k_o, k_r = jax.random.split(k, 3)
-            state = self.world.step(state, u)
-            P_k, valid_k, obs_state = self.observer(
-                k_o, params.profile, self.world.body_pose_cam(state), pts, obs_state
-            )
-            res = self.ransac(k_r, P0, P_k, valid0 & valid_k, params.ransac_threshold_m)
-            out = (res.pose.R, res.pose.t, res.ok, res.num_inliers)
-            return (state, obs_state, k), out
+        def sequence(P0):
+            """The excitation with poses against P0 (the same keys, so the same frames, on
+            every pass) -> per-step R, t, ok, inliers and the reference-ray depth samples."""
+            rays = P0 / jnp.where(P0[:, 2:3] > 0, P0[:, 2:3], 1.0)
 
-        init = (ref.state, ref.obs_state, ref.k_loop)
-        _, (R_k, t_k, ok_k, inl_k) = jax.lax.scan(body, init, u_seq)
+            def body(carry, u):
+                # The loop key rides in the carry and is split every step (keys as scan xs
+                # trip jax.debug_key_reuse under vmap, a false positive of the checker).
+                state, obs_state, k, prev, prev_ok = carry
+                k, k_o, k_r = jax.random.split(k, 3)
+                state = self.world.step(state, u)
+                uv, P_k, valid_k, obs_state = self.observer.full(
+                    k_o, params.profile, self.world.body_pose_cam(state), pts, obs_state
+                )
+                pose, ok, inl = self.estimate(
+                    k_r, P0, valid0, (uv, P_k, valid_k), params.ransac_threshold_m, prev, prev_ok
+                )
+                s = ray_depth_samples(P_k, pose.R, pose.t, rays)
+                s = jnp.where(ok & valid_k & valid0 & (s > 0), s, jnp.nan)
+                prev = Pose(jnp.where(ok, pose.R, prev.R), jnp.where(ok, pose.t, prev.t))
+                return (state, obs_state, k, prev, prev_ok | ok), (pose.R, pose.t, ok, inl, s)
+
+            init = (ref.state, ref.obs_state, ref.k_loop, eye, jnp.zeros((), bool))
+            return jax.lax.scan(body, init, u_seq)[1]
+
+        for _ in range(cfg.reference_passes):
+            # the reference depth re-measured through the poses (refine_reference_points)
+            S = jnp.concatenate([jnp.where(valid0, P0[:, 2], jnp.nan)[None], sequence(P0)[4]])
+            count = jnp.sum(jnp.isfinite(S), axis=0)
+            z = jnp.nanmedian(jnp.where(count[None] >= 5, S, 0.0), axis=0)
+            use = valid0 & (count >= 5) & jnp.isfinite(z)
+            rays = P0 / jnp.where(P0[:, 2:3] > 0, P0[:, 2:3], 1.0)
+            P0 = jnp.where(use[:, None], rays * z[:, None], P0)
+        ref.fields["P0"] = P0
+        R_k, t_k, ok_k, inl_k, _ = sequence(P0)
         # Frame 0 is the reference itself: identity, exactly.
         R_all = jnp.concatenate([jnp.eye(3, dtype=R_k.dtype)[None], R_k])
         t_all = jnp.concatenate([jnp.zeros((1, 3), t_k.dtype), t_k])
@@ -280,8 +345,12 @@ class WorldKernels:
         T_goal = self.world.pose_from_q(ident.T_cam_W, q_goal_joint)
         obs0 = self.observer.init(cfg.num_keypoints)
         # q*: the goal image measured against I_0 through the same observation + RANSAC path.
-        P_g, valid_g, _ = self.observer(k_gobs, params.profile, T_goal, ident.body_points, obs0)
-        res_g = self.ransac(k_gr, ident.P0, P_g, ident.valid0 & valid_g, params.ransac_threshold_m)
+        obs_g = self.observer.full(k_gobs, params.profile, T_goal, ident.body_points, obs0)[:3]
+        eye = Pose(jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32))
+        no = jnp.zeros((), bool)
+        pose_g, ok_g, _ = self.estimate(
+            k_gr, ident.P0, ident.valid0, obs_g, params.ransac_threshold_m, eye, no
+        )
         # A failed input-map fit (wrong dims, poor excitation) leaves M singular: such a world
         # is not servoed (u = 0), and its metrics say so, rather than feeding NaN to physics.
         enabled = ident.fit_ok & jnp.all(jnp.isfinite(ident.M))
@@ -306,8 +375,8 @@ class WorldKernels:
         problem = ServoProblem(
             ident=ident,
             controller=controller,
-            q_goal=ident.space.to_config(res_g.pose.R, res_g.pose.t),
-            goal_ok=res_g.ok,
+            q_goal=ident.space.to_config(pose_g.R, pose_g.t),
+            goal_ok=ok_g,
             enabled=enabled,
             T_goal=T_goal,
             q_start_joint=q_start_joint,
@@ -327,6 +396,8 @@ class WorldKernels:
             failures=jnp.zeros((), jnp.int32),
             error_t=e_t,
             error_r=e_r,
+            pose=eye,
+            pose_ok=no,
         )
         return problem, carry
 
@@ -341,11 +412,15 @@ class WorldKernels:
         ident = problem.ident
         key, k_o, k_r = jax.random.split(c.key, 3)
         T_now = self.world.body_pose_cam(c.world)
-        P_k, valid_k, obs = self.observer(k_o, problem.profile, T_now, ident.body_points, c.obs)
-        res = self.ransac(k_r, ident.P0, P_k, ident.valid0 & valid_k, problem.threshold)
-        q = ident.space.to_config(res.pose.R, res.pose.t)
+        uv, P_k, valid_k, obs = self.observer.full(
+            k_o, problem.profile, T_now, ident.body_points, c.obs
+        )
+        pose, ok, num_inliers = self.estimate(
+            k_r, ident.P0, ident.valid0, (uv, P_k, valid_k), problem.threshold, c.pose, c.pose_ok
+        )
+        q = ident.space.to_config(pose.R, pose.t)
         # A failed estimate would read as the reference pose (identity): hold the last good one.
-        q = jnp.where(res.ok | ~c.pd.started, q, c.pd.prev_q)
+        q = jnp.where(ok | ~c.pd.started, q, c.pd.prev_q)
         u6, pd, info = pd_step(problem.controller, c.pd, q, problem.q_goal)
         u = u6[self.slots]
         u = jnp.where(problem.enabled & jnp.all(jnp.isfinite(u)), u, 0.0)
@@ -360,10 +435,12 @@ class WorldKernels:
             step=c.step + 1,
             last_bad=jnp.where(within, c.last_bad, c.step),
             done_step=jnp.where(info.done & (c.done_step < 0), c.step, c.done_step),
-            inliers_sum=c.inliers_sum + res.num_inliers.astype(jnp.float32),
-            failures=c.failures + (~res.ok).astype(jnp.int32),
+            inliers_sum=c.inliers_sum + num_inliers.astype(jnp.float32),
+            failures=c.failures + (~ok).astype(jnp.int32),
             error_t=e_t,
             error_r=e_r,
+            pose=Pose(jnp.where(ok, pose.R, c.pose.R), jnp.where(ok, pose.t, c.pose.t)),
+            pose_ok=c.pose_ok | ok,
         )
 
     def advance(self, problem: ServoProblem, carry: ServoCarry, num_steps: int) -> ServoCarry:

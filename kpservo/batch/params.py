@@ -71,6 +71,20 @@ class EngineConfig:
     # drive: translations first, then the rotation, as discovered dims are ordered.
     actuator_slots: tuple[int, int, int] = T_SHAPE_ACTUATOR_SLOTS
     expected_dims: tuple[int, int] = (2, 1)  # ground truth (d_t, d_r) of the T-shape
+    # The pose estimator, the pixel pipeline's (kpservo.pipeline.estimate): "reprojection"
+    # (RANSAC-KU, then the fit on pixels with the depth as a weak prior, started from the KU
+    # pose and the last one) or "ku" (RANSAC-KU alone, the paper's).
+    estimator: str = "reprojection"
+    reprojection_iterations: int = 8  # Levenberg–Marquardt steps of each fit
+    reprojection_prior_sigma_rel: float = 0.03  # σ/z of the depth prior
+    reprojection_cauchy_px: float = 2.0  # Cauchy kernel scale on the pixel residual
+    reprojection_inlier_px: float = 3.0  # reprojection inlier gate, pixels
+    pixel_sigma_px: float = 0.5  # keypoint σ the fit assumes, pixels
+    # The reference I_0: the mean of this many observations of the still body (K still frames)
+    # and the reference points' depth re-measured through the sequence's poses this many times
+    # (identification.refine_reference_points); 1 and 0: the single observation, as the paper.
+    reference_frames: int = 30
+    reference_passes: int = 3
 
     def __post_init__(self) -> None:
         def bad(name, why):
@@ -91,6 +105,10 @@ class EngineConfig:
                 bad(name, "must lie in [0, 1]")
         if not (self.tol_t_m > 0 and self.tol_r_deg > 0):
             bad("tol_t_m", "tolerances must be positive")
+        if self.estimator not in ("reprojection", "ku"):
+            bad("estimator", "must be 'reprojection' or 'ku'")
+        if self.reference_frames < 1 or self.reference_passes < 0:
+            bad("reference_frames", "need reference_frames >= 1 and reference_passes >= 0")
         slots = self.actuator_slots
         if len(set(slots)) != 3 or not all(0 <= s < CONFIG_DIM for s in slots):
             bad("actuator_slots", f"need 3 distinct slots in 0..{CONFIG_DIM - 1}")

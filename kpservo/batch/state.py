@@ -104,6 +104,8 @@ class ServoCarry:
         failures: () int32, RANSAC ok=False count.
         error_t: () true translation error after the last step, metres.
         error_r: () true rotation error after the last step, radians.
+        pose: the last trusted pose estimate (a start of the next one).
+        pose_ok: () bool, ``pose`` holds an estimate.
     """
 
     world: MJXState
@@ -117,6 +119,8 @@ class ServoCarry:
     failures: jnp.ndarray
     error_t: jnp.ndarray
     error_r: jnp.ndarray
+    pose: Any = None
+    pose_ok: Any = None
 
 
 @pytree_dataclass

@@ -374,3 +374,17 @@ def estimate_pose_reprojection(
         Pose(R, t), inl, jnp.where(ok, num, 0), jnp.where(ok, rms_px, 0.0),
         jnp.where(ok, rms_m, 0.0), ku.pose, ku.ok, r1.start, ok,
     )  # fmt: skip
+
+
+def ray_depth_samples(P_k, R, t, rays):
+    """Reference-ray depths of one frame's points, mapped back by that frame's pose.
+
+    P_k: (N, 3) points of frame k; (R, t): its pose (p_k = R p_0 + t); rays: (N, 3) the
+    reference points' rays scaled to unit z (p_0 / z_0). X = Rᵀ (p_k − t) is frame k's reading
+    of body point i in the reference camera; its parameter along ray i, s = X·r / r·r, is a
+    z-depth sample of the reference point (``pipeline.identification.refine_reference_points``).
+    NumPy in, NumPy out (float64); JAX in, JAX out. -> (N,) metres.
+    """
+    xp = jnp if isinstance(P_k, jax.Array) or isinstance(R, jax.Array) else __import__("numpy")
+    X = (P_k - t) @ R  # row-wise Rᵀ (p − t)
+    return xp.sum(X * rays, axis=-1) / xp.sum(rays * rays, axis=-1)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import field
+from pathlib import Path
 
 from omegaconf import MISSING  # noqa: F401  (re-exported for apps)
 
@@ -58,6 +59,22 @@ class WorldConf:
             raise ValueError(f"world.name={self.name!r}: only 'tshape' is simulated here")
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
         return TShapeConfig(**kw)
+
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+def world_config(name: str, **overrides) -> TShapeConfig:
+    """conf/world/<name>.yaml over ``WorldConf``'s defaults (as the apps read it), with
+    ``overrides`` (e.g. ``seed=3``) -> the built ``TShapeConfig``. For scripts outside Hydra."""
+    from omegaconf import OmegaConf
+
+    path = CONF_DIR / "world" / f"{name}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in (CONF_DIR / "world").glob("*.yaml"))
+        raise ValueError(f"no world config {name!r} in {path.parent} (known: {known})")
+    merged = OmegaConf.merge(OmegaConf.structured(WorldConf), OmegaConf.load(path), overrides)
+    return WorldConf(**OmegaConf.to_container(merged)).build()
 
 
 @dataclasses.dataclass

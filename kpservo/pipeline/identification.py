@@ -16,6 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from kpservo.geometry.reprojection import ray_depth_samples
 from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_report
 from kpservo.identify.configspace import DEFAULT_NOISE_FLOOR_T_M, TRACKED_NOISE_FLOOR_R_RAD
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
@@ -314,13 +315,11 @@ def refine_reference_points(
     """
     P0 = np.asarray(P0, np.float64)
     r = P0 / np.where(P0[:, 2:3] > 0, P0[:, 2:3], 1.0)  # rays with unit z
-    rr = np.sum(r * r, axis=1)
     samples = [np.where(valid0, P0[:, 2], np.nan)]
     for k, e in enumerate(estimates):
         if k == 0 or not e.ok:
             continue
-        X = (np.asarray(P[k], np.float64) - e.t) @ e.R  # Rᵀ (p − t), row-wise
-        s = np.sum(X * r, axis=1) / rr
+        s = ray_depth_samples(np.asarray(P[k], np.float64), e.R, e.t, r)
         samples.append(np.where(valid[k] & valid0 & (s > 0), s, np.nan))
     S = np.stack(samples)
     count = np.sum(np.isfinite(S), axis=0)

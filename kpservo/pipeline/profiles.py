@@ -49,6 +49,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from kpservo.geometry.pinhole import project_points
+from kpservo.pipeline.profile_probes import MatcherProbe, RotRefProbe, TrackerProbe
+
+__all__ = ["MatcherProbe", "RotRefProbe", "TrackerProbe"]  # re-exported: the probes' module
 
 # Fields of kpservo.sim.observe.TrackerProfile that a profile file sets.
 PROFILE_FIELDS = (
@@ -61,6 +64,11 @@ PROFILE_FIELDS = (
     "dropout_rate",
     "burst_start_rate",
     "burst_end_rate",
+    "depth_disparity_sigma_px",
+    "depth_baseline_m",
+    "depth_static_fraction",
+    "depth_stereo_corr_px",
+    "depth_scale_bias",
     "quantise",
 )
 
@@ -134,6 +142,9 @@ class SequenceRecord:
         depth_rel_error: (F, N) float64, z_read / z_true − 1 at the reported pixel (NaN where
             unknown).
         stride: control steps between consecutive scored frames.
+        depth_true: (F, N) float64 z_true at the reported pixel, metres (None: not recorded).
+        depth_rel_error_again: (F, N) the same frame's error under a second draw of the
+            per-frame depth noise (the same camera: its static part shared), or None.
     """
 
     uv: np.ndarray
@@ -142,6 +153,8 @@ class SequenceRecord:
     in_view: np.ndarray
     depth_rel_error: np.ndarray
     stride: int = 1
+    depth_true: np.ndarray | None = None
+    depth_rel_error_again: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         f, n = self.reported.shape
@@ -168,6 +181,11 @@ class ProfileEstimate:
     quantise: bool
     depth_corr_weight: float = 0.0
     depth_corr_px: float = 30.0
+    depth_disparity_sigma_px: float = 0.0
+    depth_baseline_m: float = 0.075
+    depth_static_fraction: float = 0.7
+    depth_stereo_corr_px: float = 6.0
+    depth_scale_bias: float = 0.0
     stats: dict = dataclasses.field(default_factory=dict)
 
     def profile_fields(self) -> dict:
@@ -318,10 +336,17 @@ def estimate_profile(
     *,
     outlier_px: float = 3.0,
     max_outlier_radius_px: float = 200.0,
+    stereo: tuple[float, float, float] | None = None,
 ) -> ProfileEstimate:
     """Pool one method's records into a measured profile (see the module docstring).
 
     outlier_px: a report farther than this from the truth is an outlier, pixels.
+    stereo: (focal_px, baseline_m, corr_px) of a stereo camera: the depth error is then fitted
+        as the stereo terms (``depth_disparity_sigma_px``: 1.4826 · MAD of the disparity error
+        f b / z_read − f b / z_true; ``depth_static_fraction``: its correlation with the same
+        frame's error under a second per-frame draw; ``depth_scale_bias``: the median
+        z_read / z_true − 1; the correlation length is the camera's) and ``depth_sigma_rel``
+        is 0. Needs records with ``depth_true`` and ``depth_rel_error_again``.
     """
     if not records:
         raise ValueError("estimate_profile needs at least one SequenceRecord")
@@ -329,12 +354,17 @@ def estimate_profile(
     if len(strides) != 1:
         raise ValueError(f"records have different strides {sorted(strides)}")
     stride = strides.pop()
-    err, rel, quant = [], [], []
+    err, rel, quant, z_true, rel2 = [], [], [], [], []
     for r in records:
         ok = r.reported & r.in_view
         e = (r.uv - r.uv_true)[ok]  # (M, 2)
         err.append(e)
         rel.append(r.depth_rel_error[ok])
+        if stereo is not None:
+            if r.depth_true is None or r.depth_rel_error_again is None:
+                raise ValueError("stereo fitting needs records with depth_true and a second draw")
+            z_true.append(r.depth_true[ok])
+            rel2.append(r.depth_rel_error_again[ok])
         u = r.uv[ok]
         quant.append(np.abs(u - np.round(u)) < 1e-4)
     err = np.concatenate(err) if err else np.zeros((0, 2))
@@ -363,6 +393,25 @@ def estimate_profile(
     depth_sigma = (
         MAD_TO_SIGMA * float(np.median(np.abs(d_in - np.median(d_in)))) if len(d_in) else 0.0
     )
+    stereo_fields = {}
+    if stereo is not None:
+        f_px, b_m, corr_px = stereo
+        fb = f_px * b_m
+        z = np.concatenate(z_true)[inl]
+        r1, r2 = rel[inl], np.concatenate(rel2)[inl]
+        use = np.isfinite(z) & np.isfinite(r1) & np.isfinite(r2) & (z > 0)
+        d1 = fb / (z[use] * (1 + r1[use])) - fb / z[use]
+        d2 = fb / (z[use] * (1 + r2[use])) - fb / z[use]
+        if len(d1) < 10:
+            raise ValueError("too few depth readings to fit the stereo terms")
+        sd = MAD_TO_SIGMA * float(np.median(np.abs(d1 - np.median(d1))))
+        keep = (np.abs(d1 - np.median(d1)) < 5 * sd) & (np.abs(d2 - np.median(d2)) < 5 * sd)
+        share = float(np.clip(np.corrcoef(d1[keep], d2[keep])[0, 1], 0.0, 1.0))
+        stereo_fields = dict(
+            depth_disparity_sigma_px=sd, depth_baseline_m=b_m, depth_static_fraction=share,
+            depth_stereo_corr_px=corr_px, depth_scale_bias=float(np.median(d_in)),
+        )  # fmt: skip
+        depth_sigma = 0.0
     b = burst_statistics(records)
     # Per scored frame -> per control step (first order): bursts last stride× longer in steps.
     s_step = b["burst_start_rate"] / stride
@@ -399,83 +448,8 @@ def estimate_profile(
         burst_end_rate=min(e_step, 1.0),
         quantise=bool(quant.size and np.mean(quant) > 0.9),
         stats=stats,
+        **stereo_fields,
     )
-
-
-# ---------------------------------------------------------------------------------------------
-# Probes: one method under test, run on rendered frames
-# ---------------------------------------------------------------------------------------------
-
-
-class TrackerProbe:
-    """A temporal tracker (``reset``/``step``) seeded on a grid inside the top face."""
-
-    def __init__(self, name: str, tracker, spacing_px: int = 4):
-        self.name = name
-        self.tracker = tracker
-        self.spacing_px = int(spacing_px)
-        self.stride = 1  # a tracker must see every frame
-
-    def start(self, rgb: np.ndarray, face_mask: np.ndarray) -> np.ndarray:
-        from kpservo.pipeline.identification import grid_seeds
-        from kpservo.vision.matchers.protocol import to_gray
-
-        # The identification stage's Shi–Tomasi grid, on the same grey image.
-        uv0 = grid_seeds(to_gray(rgb), face_mask, self.spacing_px)
-        self.tracker.reset(rgb, uv0)
-        return uv0
-
-    def observe(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        uv, vis = self.tracker.step(rgb)
-        return np.asarray(uv, float), np.asarray(vis, bool)
-
-
-class MatcherProbe:
-    """A per-frame matcher (``detect``/``match_features``): I_0 features inside the top face,
-    each frame detected over the whole image and matched to them (as the servo stage does)."""
-
-    def __init__(self, name: str, matcher, stride: int = 1):
-        self.name = name
-        self.matcher = matcher
-        self.stride = int(stride)
-        self._f0 = None
-
-    def start(self, rgb: np.ndarray, face_mask: np.ndarray) -> np.ndarray:
-        self._f0 = self.matcher.detect(rgb, face_mask)
-        return np.asarray(self._f0.kpts, float)
-
-    def observe(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n = len(self._f0)
-        uv = np.zeros((n, 2))
-        rep = np.zeros(n, bool)
-        m = self.matcher.match_features(self._f0, self.matcher.detect(rgb, None))
-        uv[m.idx0] = m.kpts1
-        rep[m.idx0] = True
-        return uv, rep
-
-
-class RotRefProbe:
-    """``kpservo.vision.rotref.RotRefMatcher``: the best rotated reference's raw matches (all
-    of them, as RANSAC-KU downstream would see them), in I_0 keypoint identities."""
-
-    def __init__(self, name: str, rotref, stride: int = 1):
-        self.name = name
-        self.rotref = rotref
-        self.stride = int(stride)
-        self._n = 0
-
-    def start(self, rgb: np.ndarray, face_mask: np.ndarray) -> np.ndarray:
-        f0 = self.rotref.set_reference(rgb, face_mask)
-        self._n = len(f0)
-        return np.asarray(f0.kpts, float)
-
-    def observe(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        res = self.rotref.match(rgb)
-        uv = np.zeros((self._n, 2))
-        rep = np.zeros(self._n, bool)
-        uv[res.matches.idx0] = res.matches.kpts1
-        rep[res.matches.idx0] = True
-        return uv, rep
 
 
 @dataclasses.dataclass
@@ -550,7 +524,8 @@ def record_profile_sequence(
         uv0 = p.start(rgb0, mask0)
         P_B, on = backproject_to_top_face(uv0, R0, t0, K, cfg.thickness_m, cfg.bar_size_m,
                                           cfg.stem_size_m)  # fmt: skip
-        rows = {k: [] for k in ("uv", "uv_true", "reported", "in_view", "depth_rel_error")}
+        keys = ("uv", "uv_true", "reported", "in_view", "depth_rel_error", "depth_true")
+        rows = {k: [] for k in keys + (("depth_rel_error_again",) if static is not None else ())}
         states.append(_ProbeState(p, P_B, on, rows))
     n_steps = len(commands)
     for k, u in enumerate(commands, start=1):
@@ -559,6 +534,9 @@ def record_profile_sequence(
         if not due:
             continue
         rgb, depth_clean, depth_noisy = render()
+        # a second draw of the per-frame noise on the same frame (the stereo model's static
+        # part is shared): measures the static share as the pipeline's depth sampling sees it
+        again = None if static is None else apply_depth_noise(depth_clean, noise, rng, static)
         T = world.body_pose_cam()
         R, t = np.asarray(T.R, float), np.asarray(T.t, float)
         for s in due:
@@ -577,6 +555,12 @@ def record_profile_sequence(
             s.rows["reported"].append(rep & okr)  # the model's "valid": reported with depth
             s.rows["in_view"].append(in_view)
             s.rows["depth_rel_error"].append(rel)
+            s.rows["depth_true"].append(np.where(okc, zc, np.nan))
+            if again is not None:
+                za, oka = sample_depth(again, uv, **depth_kwargs)
+                s.rows["depth_rel_error_again"].append(
+                    np.where(oka & okc, za / np.where(okc, zc, 1.0) - 1.0, np.nan)
+                )
         if on_frame is not None:
             on_frame(k, n_steps)
     out = {}

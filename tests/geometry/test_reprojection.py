@@ -152,3 +152,88 @@ def test_vmaps_over_problems():
     res = f(P, uv, z, starts)
     for i, s in enumerate(scenes):
         assert _rot_err_deg(res.pose.R[i], s[2]) < 0.01
+
+
+# ---- the estimator: RANSAC-KU, then the fit on pixels -------------------------------------
+
+
+def _estimate(P, uv, z, valid, prev=None, prev_ok=False, **kw):
+    from kpservo.geometry.reprojection import estimate_pose_reprojection
+
+    return estimate_pose_reprojection(
+        jax.random.key(0), jnp.asarray(P, jnp.float32), jnp.asarray(uv, jnp.float32),
+        jnp.asarray(z, jnp.float32), jnp.asarray(valid), INTR, prev, prev_ok, **kw,
+    )  # fmt: skip
+
+
+def test_estimator_recovers_the_pose_with_outliers_and_static_depth_error():
+    rng, P, R, t, Q, uv = _scene(3, n=200)
+    # reference depth off along its rays by a smooth (static) 2 mm field, current depth 0.3 %
+    P_ref = P * (1.0 + 0.002 * np.sin(P[:, :1] * 40.0))
+    z = Q[:, 2] * (1.0 + 0.003 * rng.standard_normal(len(P)))
+    bad = rng.random(len(P)) < 0.2  # 20 % gross outliers in the pixels
+    uv_obs = np.where(bad[:, None], uv + rng.uniform(15, 40, (len(P), 2)), uv)
+    z = np.where(bad, z * 1.1, z)
+    res = _estimate(P_ref, uv_obs, z, np.ones(len(P), bool))
+    assert bool(res.ok)
+    inl = np.asarray(res.inliers)
+    assert not inl[bad].any() and inl[~bad].mean() > 0.95
+    ku = Rotation.from_matrix(np.asarray(res.ku_pose.R))
+    assert _rot_err_deg(res.pose.R, R) < 0.5 * _rot_err_deg(ku.as_matrix(), R) + 0.02
+    assert float(res.rms_px) < 0.5
+
+
+def test_estimator_uses_points_without_depth_and_the_previous_pose():
+    _, P, R, t, Q, uv = _scene(5, n=120)
+    z = np.where(np.arange(len(P)) % 2 == 0, Q[:, 2], 0.0)  # half the readings missing
+    res = _estimate(P, uv, z, np.ones(len(P), bool))
+    assert bool(res.ok) and int(res.num_inliers) == len(P)  # pixels alone count as inliers
+    assert _rot_err_deg(res.pose.R, R) < 0.02
+    # no depth at all: RANSAC-KU fails, the previous pose starts the pixel fit
+    R_prev = Rotation.from_rotvec([0.01, 0.0, -0.01]).as_matrix() @ R
+    prev = Pose(jnp.asarray(R_prev, jnp.float32), jnp.asarray(t + 0.003, jnp.float32))
+    res2 = _estimate(P, uv, np.zeros(len(P)), np.ones(len(P), bool), prev, True)
+    assert not bool(res2.ku_ok) and bool(res2.ok)
+    assert _rot_err_deg(res2.pose.R, R) < 0.05
+    res3 = _estimate(P, uv, np.zeros(len(P)), np.ones(len(P), bool))  # ... and without it
+    assert np.all(np.isfinite(np.asarray(res3.pose.R)))
+
+
+def test_estimator_is_finite_and_not_ok_on_degenerate_input():
+    _, P, R, t, Q, uv = _scene(6, n=40)
+    nan = np.full_like(P, np.nan)
+    for args in (
+        (P, uv, Q[:, 2], np.zeros(len(P), bool)),  # nothing valid
+        (nan, uv, Q[:, 2], np.ones(len(P), bool)),  # NaN reference
+        (P[:3], uv[:3], Q[:3, 2], np.ones(3, bool)),  # too few points
+    ):
+        res = _estimate(*args)
+        assert not bool(res.ok) and int(res.num_inliers) == 0
+        for leaf in jax.tree.leaves(res):
+            assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    with pytest.raises(ValueError, match="P_ref"):
+        _estimate(P, uv[:5], Q[:, 2], np.ones(len(P), bool))
+
+
+def test_estimator_vmaps_over_frames():
+    from kpservo.geometry.reprojection import estimate_pose_reprojection
+
+    scenes = [_scene(s, n=64) for s in (7, 8, 9)]
+    P = jnp.asarray(np.stack([sc[1] for sc in scenes]), jnp.float32)
+    uv = jnp.asarray(np.stack([sc[5] for sc in scenes]), jnp.float32)
+    z = jnp.asarray(np.stack([sc[4][:, 2] for sc in scenes]), jnp.float32)
+    f = jax.jit(jax.vmap(lambda k, a, b, c: estimate_pose_reprojection(
+        k, a, b, c, jnp.ones(64, bool), INTR)))  # fmt: skip
+    res = f(jax.random.split(jax.random.key(1), 3), P, uv, z)
+    for i, sc in enumerate(scenes):
+        assert bool(res.ok[i]) and _rot_err_deg(res.pose.R[i], sc[2]) < 0.02
+
+
+def test_ray_depth_samples_read_the_reference_depth_through_a_pose():
+    from kpservo.geometry.reprojection import ray_depth_samples
+
+    _, P, R, t, Q, _ = _scene(10, n=50)
+    rays = P / P[:, 2:3]
+    np.testing.assert_allclose(ray_depth_samples(Q, R, t, rays), P[:, 2], atol=1e-12)
+    got = ray_depth_samples(jnp.asarray(Q), jnp.asarray(R), jnp.asarray(t), jnp.asarray(rays))
+    np.testing.assert_allclose(np.asarray(got), P[:, 2], atol=1e-5)

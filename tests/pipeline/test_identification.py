@@ -116,3 +116,69 @@ def test_config_validation():
         PoseEstimatorConfig(refine="magic")
     with pytest.raises(ValueError):
         dataclasses.replace(IdentificationConfig(), max_seeds=2)
+
+
+def test_average_still_frames_means_depth_and_keeps_persistent_holes():
+    import dataclasses as dc
+
+    from kpservo.pipeline.identification import average_still_frames
+    from kpservo.rgbd import Intrinsics, RGBDFrame
+
+    intr = Intrinsics(100.0, 100.0, 3.5, 2.5, 8, 6)
+    rng = np.random.default_rng(0)
+    frames = []
+    for k in range(10):
+        d = (1.0 + 0.01 * rng.standard_normal((6, 8))).astype(np.float32)
+        d[0, 0] = 0.0  # a hole in every frame
+        if k % 3 == 0:
+            d[1, 1] = 0.0  # a hole in some frames
+        frames.append(RGBDFrame(np.full((6, 8, 3), k, np.uint8), d, intr, float(k), k))
+    avg = average_still_frames(frames)
+    D = np.stack([f.depth for f in frames])
+    assert avg.depth[0, 0] == 0.0
+    assert avg.depth[1, 1] == pytest.approx(D[D[:, 1, 1] > 0, 1, 1].mean(), rel=1e-6)
+    assert avg.depth[3, 4] == pytest.approx(D[:, 3, 4].mean(), rel=1e-6)
+    assert avg.rgb is frames[0].rgb and avg.timestamp == 0.0
+    with pytest.raises(ValueError, match="intrinsics"):
+        other = Intrinsics(90.0, 90.0, 3.5, 2.5, 8, 6)
+        average_still_frames([frames[0], dc.replace(frames[1], intrinsics=other)])
+    with pytest.raises(ValueError, match="at least one"):
+        average_still_frames([])
+
+
+def test_refine_reference_points_removes_an_error_fixed_in_image_coordinates():
+    """The reference's static depth error averages out through the sequence's poses."""
+    from kpservo.pipeline.estimate import PoseEstimate
+    from kpservo.pipeline.identification import refine_reference_points
+
+    rng = np.random.default_rng(1)
+    n, T = 150, 40
+    xy = rng.uniform(-0.1, 0.1, (n, 2))
+    X = np.c_[xy, np.zeros(n)] + [0.0, 0.0, 1.0]  # body points in I_0 (camera frame)
+
+    def static_error(P):  # depends on where the point is seen: fixed in image coordinates
+        return 0.003 * np.sin(P[:, 0] / P[:, 2] * 60.0 + 1.0) * np.cos(P[:, 1] / P[:, 2] * 45.0)
+
+    def seen(P):  # the camera's reading: the point moved along its ray by the static error
+        return P * (1.0 + static_error(P) / P[:, 2])[:, None]
+
+    P = np.zeros((T + 1, n, 3))
+    ests = []
+    for k in range(T + 1):
+        a = 0.0 if k == 0 else rng.uniform(-0.6, 0.6)
+        c, s = np.cos(a), np.sin(a)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        shift = np.r_[rng.uniform(-0.05, 0.05, 2), 0.0] if k else np.zeros(3)
+        t = np.array([0.0, 0.0, 1.0]) - R @ [0.0, 0.0, 1.0] + shift
+        P[k] = seen(X @ R.T + t)
+        ests.append(PoseEstimate(R, t, np.ones(n, bool), n, 0.0, True))
+    valid = np.ones((T + 1, n), bool)
+    before = np.abs(P[0, :, 2] - X[:, 2])
+    out = refine_reference_points(P[0], valid[0], P, valid, ests)
+    after = np.abs(out[:, 2] - X[:, 2])
+    assert np.median(after) < 0.3 * np.median(before)
+    # the refined points stay on their rays (the pixel is the precise part)
+    np.testing.assert_allclose(out[:, :2] / out[:, 2:], P[0, :, :2] / P[0, :, 2:], atol=1e-6)
+    # a frame that is not ok contributes nothing; too few samples leave a point unchanged
+    lone = refine_reference_points(P[0], valid[0], P[:3], valid[:3], ests[:3])
+    np.testing.assert_array_equal(lone, P[0].astype(np.float32))
