@@ -263,6 +263,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--kind", choices=("translation", "rotation"), default=None,
                    help="identify live: which sequence to record first")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="T (default 16 / 36)")
+    p.add_argument("--still-frames", type=int, default=30,
+                   help="frames of the still robot before the excitation, averaged into I_0's "
+                   "depth (the reference of every pose; 30 = 3 s at 10 Hz)")  # fmt: skip
     p.add_argument("--speed", type=float, default=0.3, help="translation speed, m/s")
     p.add_argument("--turns", type=float, default=1.05, help="rotation: turns over T")
     p.add_argument("--reverse", action="store_true", help="drive backwards / turn clockwise")
@@ -544,7 +547,8 @@ def do_record(a, dev: Devices, run: Path, kind: str, estop) -> dict:
             "sim_start_pose_2d": _sim_pose(dev, a)}  # fmt: skip
     after = (lambda k: {"pose_2d": twin.pose_2d.tolist()}) if twin is not None else None
     frames = record_sequence_folder(dev.camera, act, u, dev.dt, run / "recording", meta=meta,
-                             after_frame=after, fsync=not a.fast_recording)  # fmt: skip
+                             after_frame=after, fsync=not a.fast_recording,
+                             still_frames=a.still_frames)  # fmt: skip
     out = {"kind": kind, "frames": len(frames), "commands": u.tolist()[:1], "dt_s": dev.dt,
            "recording": str(run / "recording")}  # fmt: skip
     if twin is not None:

@@ -141,19 +141,23 @@ class WorldKernels:
             min_inliers=cfg.ransac_min_inliers,
         )
 
-    def estimate(self, key, P0, valid0, obs, threshold, prev: Pose, prev_ok):
+    def estimate(self, key, P0, valid0, obs, threshold, prev: Pose, prev_ok, pixel_sigma):
         """One frame's pose against the reference, by ``config.estimator``.
 
         P0, valid0: the reference points; obs: (uv, P, valid) of the frame; prev, prev_ok: the
-        last trusted pose (a start of the reprojection fit). -> (Pose, ok, num_inliers).
+        last trusted pose (a start of the reprojection fit); pixel_sigma: the tracker's pixel
+        σ (the profile's: the keypoint level knows it; at least 0.05 px). -> (Pose, ok,
+        num_inliers).
         """
         cfg = self.config
         uv, P, valid = obs
         if cfg.estimator == "ku":
             res = self.ransac(key, P0, P, valid0 & valid, threshold)
             return res.pose, res.ok, res.num_inliers
-        noise = ReprojectionNoise.default(
-            cfg.pixel_sigma_px, cfg.reprojection_prior_sigma_rel, cfg.reprojection_cauchy_px
+        noise = ReprojectionNoise(
+            jnp.maximum(jnp.asarray(pixel_sigma, jnp.float32), 0.05),
+            jnp.float32(cfg.reprojection_prior_sigma_rel),
+            jnp.float32(cfg.reprojection_cauchy_px),
         )
         res = estimate_pose_reprojection(
             key, P0, uv, P[:, 2], valid0 & valid, self.observer.intr[:4], prev, prev_ok,
@@ -222,8 +226,9 @@ class WorldKernels:
                     k_o, params.profile, self.world.body_pose_cam(state), pts, obs_state
                 )
                 pose, ok, inl = self.estimate(
-                    k_r, P0, valid0, (uv, P_k, valid_k), params.ransac_threshold_m, prev, prev_ok
-                )
+                    k_r, P0, valid0, (uv, P_k, valid_k), params.ransac_threshold_m, prev,
+                    prev_ok, params.profile.pixel_sigma_px,
+                )  # fmt: skip
                 s = ray_depth_samples(P_k, pose.R, pose.t, rays)
                 s = jnp.where(ok & valid_k & valid0 & (s > 0), s, jnp.nan)
                 prev = Pose(jnp.where(ok, pose.R, prev.R), jnp.where(ok, pose.t, prev.t))
@@ -349,8 +354,9 @@ class WorldKernels:
         eye = Pose(jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32))
         no = jnp.zeros((), bool)
         pose_g, ok_g, _ = self.estimate(
-            k_gr, ident.P0, ident.valid0, obs_g, params.ransac_threshold_m, eye, no
-        )
+            k_gr, ident.P0, ident.valid0, obs_g, params.ransac_threshold_m, eye, no,
+            params.profile.pixel_sigma_px,
+        )  # fmt: skip
         # A failed input-map fit (wrong dims, poor excitation) leaves M singular: such a world
         # is not servoed (u = 0), and its metrics say so, rather than feeding NaN to physics.
         enabled = ident.fit_ok & jnp.all(jnp.isfinite(ident.M))
@@ -416,8 +422,9 @@ class WorldKernels:
             k_o, problem.profile, T_now, ident.body_points, c.obs
         )
         pose, ok, num_inliers = self.estimate(
-            k_r, ident.P0, ident.valid0, (uv, P_k, valid_k), problem.threshold, c.pose, c.pose_ok
-        )
+            k_r, ident.P0, ident.valid0, (uv, P_k, valid_k), problem.threshold, c.pose,
+            c.pose_ok, problem.profile.pixel_sigma_px,
+        )  # fmt: skip
         q = ident.space.to_config(pose.R, pose.t)
         # A failed estimate would read as the reference pose (identity): hold the last good one.
         q = jnp.where(ok | ~c.pd.started, q, c.pd.prev_q)

@@ -79,7 +79,6 @@ class EngineConfig:
     reprojection_prior_sigma_rel: float = 0.03  # σ/z of the depth prior
     reprojection_cauchy_px: float = 2.0  # Cauchy kernel scale on the pixel residual
     reprojection_inlier_px: float = 3.0  # reprojection inlier gate, pixels
-    pixel_sigma_px: float = 0.5  # keypoint σ the fit assumes, pixels
     # The reference I_0: the mean of this many observations of the still body (K still frames)
     # and the reference points' depth re-measured through the sequence's poses this many times
     # (identification.refine_reference_points); 1 and 0: the single observation, as the paper.

@@ -33,6 +33,7 @@ from kpservo.geometry.se3 import Pose
 
 _HIGHEST = jax.lax.Precision.HIGHEST
 _MIN_Z_M = 1e-3  # a moved point nearer than this (or behind the camera) counts as unused
+PRIOR_FROM_RESIDUAL = 2.0  # depth prior σ = this × the KU fit's 3-D residual RMS (see below)
 
 
 @pytree_dataclass
@@ -282,7 +283,10 @@ def estimate_pose_reprojection(
        (``uv`` at depth ``z``, where there is a reading): inliers and a first pose;
     2. ``refine_pose_reprojection`` on those inliers (all valid points if RANSAC failed)
        started from the KU pose and from ``prev`` (the last frame's pose, where ``prev_ok``),
-       keeping the better (planar PnP has two nearby minima near fronto-parallel);
+       keeping the better (planar PnP has two nearby minima near fronto-parallel); the depth
+       prior's σ follows the KU fit's 3-D residual (``PRIOR_FROM_RESIDUAL`` times it, within
+       [0.1 %, ``noise.depth_sigma_rel``] of z): clean depth keeps its weight, poor depth
+       loses it;
     3. inliers anew, in the image: every valid correspondence (with or without a depth
        reading) whose reprojection residual is below ``inlier_px``; the fit once more on them.
 
@@ -344,6 +348,22 @@ def estimate_pose_reprojection(
         jnp.stack([ku.pose.t.astype(dtype), second.t]),
     )
     use1 = jnp.where(ku.ok, ku.inliers & has_z, valid)
+    # The depth prior trusts the current depth as much as it deserves: the KU fit's 3-D
+    # residual is what the two frames' depth errors make of ‖X − q‖ (mostly along the rays),
+    # so it sets the prior's σ (twice it: the errors are correlated and partly static), between
+    # 0.1 % and ``noise.depth_sigma_rel`` (the weakest) of z.
+    w_in = (ku.inliers & has_z).astype(dtype)
+    z_mean = jnp.sum(w_in * zc) / jnp.maximum(jnp.sum(w_in), 1.0)
+    sigma_rel = jnp.where(
+        ku.ok,
+        jnp.clip(
+            PRIOR_FROM_RESIDUAL * ku.rms / jnp.maximum(z_mean, _MIN_Z_M),
+            1e-3,
+            noise.depth_sigma_rel,
+        ),
+        noise.depth_sigma_rel,
+    )  # fmt: skip
+    noise = ReprojectionNoise(noise.sigma_px, sigma_rel.astype(dtype), noise.huber_px)
     fit = dict(noise=noise, iterations=iterations, min_points=4)
     r1 = refine_pose_reprojection(Pc, uvc, zc, use1, intr, starts, **fit)
 

@@ -23,12 +23,20 @@ def load_sequence(path: str | Path) -> tuple[list[RGBDFrame], np.ndarray, dict]:
     """A recording folder -> (frames I_0..I_T, commands (T, 2), manifest meta).
 
     The commands are the recorded ``apply`` lines; a recording of a sequence holds one command
-    between consecutive frames (I_0 first), so T = frames − 1 is checked.
+    between consecutive frames (I_0 first), so T = frames − 1 is checked. A recording made with
+    ``still_frames`` K > 1 (its meta says so) starts with K frames of the still body: I_0 is
+    their ``average_still_frames``, as when it was recorded.
     """
     from kpservo.hardware.replay import RecordingError, ReplaySource
+    from kpservo.pipeline.identification import average_still_frames
 
     src = ReplaySource(path)
     frames = [src.frame(i) for i in range(len(src))]
+    k_still = int(src.manifest.get("meta", {}).get("still_frames", 1))
+    if k_still > 1:
+        if len(frames) < k_still:
+            raise RecordingError(f"{path}: {len(frames)} frames, fewer than {k_still} still ones")
+        frames = [average_still_frames(frames[:k_still])] + frames[k_still:]
     cmds = [c["u"] for c in src.commands if c.get("kind", "apply") == "apply"]
     commands = np.asarray(cmds, np.float64).reshape(-1, 2)
     if len(frames) < 2:
@@ -54,8 +62,12 @@ def record_sequence_folder(
     meta: dict | None = None,
     after_frame: Callable[[int], dict | None] | None = None,
     fsync: bool = True,
+    still_frames: int = 1,
 ) -> list[RGBDFrame]:
     """Record an excitation (I_0, then apply + capture per command) into a recording folder.
+
+    With ``still_frames`` K > 1 the K captures of the still body are all recorded (the meta
+    says K, ``load_sequence`` averages them again) and I_0 is their mean depth.
 
     ``after_frame(k)`` may return per-frame extras (e.g. the twin's true pose) collected into
     the manifest's ``meta["per_frame"]``. The recording is closed (complete) on return and on
@@ -63,7 +75,8 @@ def record_sequence_folder(
     """
     from kpservo.hardware.recording import Recorder, RecordingActuator, RecordingSource
 
-    rec = Recorder(path, source.intrinsics, meta=dict(meta or {}, dt_s=float(dt)), fsync=fsync)
+    meta = dict(meta or {}, dt_s=float(dt), still_frames=int(still_frames))
+    rec = Recorder(path, source.intrinsics, meta=meta, fsync=fsync)
     extras: list[dict] = []
     src = RecordingSource(source, rec)
     act = RecordingActuator(actuator, rec)
@@ -75,7 +88,9 @@ def record_sequence_folder(
 
     ended = None
     try:
-        frames = record_excitation(src, act, commands, dt, on_frame=on_frame)
+        frames = record_excitation(
+            src, act, commands, dt, still_frames=still_frames, on_frame=on_frame
+        )
     except BaseException as e:
         ended = type(e).__name__
         raise
