@@ -78,9 +78,12 @@ class DepthCalConfig:
         min_plane_share: the plane must hold this share of the pixels that have readings.
         max_sigma_px: a residual σ above this (disparity pixels) is not stereo noise on a
             plane (SGBM-class matchers: 0.05–0.3 px on texture).
-        smooth_px: scale (Gaussian σ, pixels) above which residual structure is "large".
+        smooth_corr: structure wider than this many jitter correlation lengths (Gaussian σ)
+            is "large-scale".
         max_large_share: refuse when more than this share of the static residual variance is
             large-scale (a curved or wavy surface, several surfaces, a warped camera).
+        max_corr_ratio: refuse when the static and jitter correlation lengths differ by more
+            than this factor (the model has one ℓ; on a flat target they agree within ~5 %).
         motion_sigmas: refuse when per-frame plane changes beyond the jitter's own exceed this
             fraction of the per-pixel jitter σ (they would inflate σ_j² by its square).
         remove_frame_planes: subtract each frame's own plane change (tolerates slow drift of
@@ -102,8 +105,9 @@ class DepthCalConfig:
     edge_erode_px: int = 4
     min_plane_share: float = 0.5
     max_sigma_px: float = 1.0
-    smooth_px: float = 40.0
+    smooth_corr: float = 3.0
     max_large_share: float = 0.5
+    max_corr_ratio: float = 1.5
     motion_sigmas: float = 0.3
     remove_frame_planes: bool = False
     tile_px: int = 80
@@ -547,9 +551,17 @@ def fit_depth_noise(
     frame_plane_var = float(np.einsum("ki,ij,kj->", fp, a_keep.T @ a_keep, fp)) / (
         n_fr * a_keep.shape[0]
     )
+    # The jitter without each frame's plane change: its ℓ and σ are what the motion check
+    # compares against (motion would otherwise pass for a wide, strong jitter).
+    jit_fp = np.empty_like(jit)
+    for k_ in range(n_fr):
+        change = (fp[k_, 0] * u + fp[k_, 1] * v + fp[k_, 2]).astype(np.float32)
+        jit_fp[k_] = np.where(M[k_], jit[k_] - change, np.float32(0))
+    var_j_fp = float(np.einsum("khw,khw->", jit_fp, jit_fp, dtype=np.float64)) / max(
+        float(np.where(keep, n_p - 1, 0).sum()), 1.0
+    )
     if cfg.remove_frame_planes:
-        for k_ in range(n_fr):
-            jit[k_] = np.where(M[k_], jit[k_] - (fp[k_, 0] * u + fp[k_, 1] * v + fp[k_, 2]), 0)
+        jit = jit_fp
     # Variance split (pooled over pixels).
     q_var = np.zeros((h, w))
     if depth_quantum_m > 0:
@@ -587,7 +599,7 @@ def fit_depth_noise(
     # The jitter's ℓ is measured on up to ``corr_frames`` frames: each frame is a new field,
     # so a dozen already pin ℓ far tighter than the static field's one realisation does.
     pick = np.linspace(0, n_fr - 1, min(n_fr, cfg.corr_frames)).round().astype(int)
-    num_j, cnt_j = _tile_autocov(jit[pick], M[pick], ey, ex, R)
+    num_j, cnt_j = _tile_autocov(jit_fp[pick], M[pick], ey, ex, R)
     T = sums["P"].size
 
     def estimate(drop: int | None, near: dict | None = None) -> dict:
@@ -646,36 +658,51 @@ def fit_depth_noise(
         raise DepthCalError("no measurable depth noise on the plane (σ_d = 0)")
     # Motion: the jitter fields' own per-frame plane variance is ~3 σ_j² (4πℓ²/area).
     area = float(keep.sum())
-    ell_j = full["corr_jitter_px"]
-    expect = 3.0 * full["var_j_meas"] * min(1.0, 4 * math.pi * ell_j**2 / area) * (1 - 1 / n_fr)
+    ell_j = float(np.clip(full["corr_jitter_px"], 0.5, R / 2.0))
+    expect = 3.0 * var_j_fp * min(1.0, 4 * math.pi * ell_j**2 / area) * (1 - 1 / n_fr)
     excess = frame_plane_var - expect
-    motion_limit = (cfg.motion_sigmas**2) * full["var_j_meas"]
-    if not cfg.remove_frame_planes and excess > motion_limit:
+    if not cfg.remove_frame_planes and excess > cfg.motion_sigmas**2 * var_j_fp:
         raise DepthCalError(
             f"the scene moved between frames: per-frame plane changes of "
             f"{math.sqrt(frame_plane_var):.3g} px RMS (disparity), the jitter explains "
-            f"{math.sqrt(expect):.3g} px; hold camera and plane still (a tripod, nobody "
-            "touching either), let the camera warm up, or allow slow drift (remove_frame_planes"
-            " / --allow-drift)"
+            f"{math.sqrt(expect):.3g} px (jitter {math.sqrt(var_j_fp):.3g} px per pixel); hold "
+            "camera and plane still (a tripod, nobody touching either), let the camera warm "
+            "up, or allow slow drift (remove_frame_planes / --allow-drift)"
         )
-    lp_num = cv2.GaussianBlur((ebar * kf).astype(np.float32), (0, 0), cfg.smooth_px)
-    lp_den = cv2.GaussianBlur(kf.astype(np.float32), (0, 0), cfg.smooth_px)
-    lp = np.where(lp_den > 0.05, lp_num / np.maximum(lp_den, 1e-6), 0.0)
-    large_share = float((lp[keep] ** 2).sum() / max(float((ebar[keep] ** 2).sum()), 1e-300))
-    if large_share > cfg.max_large_share:
-        raise DepthCalError(
-            f"no plane: {large_share:.0%} of the residual varies over more than "
-            f"{cfg.smooth_px:.0f} px (a curved or wavy surface, several surfaces, or a warped "
-            "depth map; the stereo model has no such term): use one flat, rigid target"
-        )
-    say("fit", 5, 5)
-    for name in ("corr_px", "corr_jitter_px"):
+    for name in ("corr_jitter_px",):
         ell = full[name]
         if not 0.5 <= ell <= R / 2.0:
             raise DepthCalError(
                 f"{name} = {ell:.3g} px lies outside what lags up to {R} px resolve "
                 f"(0.5 to {R / 2:g} px); raise max_lag_px (and tile_px) for a wider correlation"
             )
+    # Structure far wider than the noise's correlation is the surface, not the camera's noise:
+    # a Gaussian-smoothed field of length ℓ keeps ℓ²/(ℓ² + L²) of its variance under a blur of
+    # L = smooth_corr ℓ (10 % at 3ℓ); a wave or a bend keeps most of its own.
+    smooth_px = cfg.smooth_corr * full["corr_jitter_px"]
+    lp_num = cv2.GaussianBlur((ebar * kf).astype(np.float32), (0, 0), smooth_px)
+    lp_den = cv2.GaussianBlur(kf.astype(np.float32), (0, 0), smooth_px)
+    lp = np.where(lp_den > 0.05, lp_num / np.maximum(lp_den, 1e-6), 0.0)
+    large_share = float((lp[keep] ** 2).sum() / max(float((ebar[keep] ** 2).sum()), 1e-300))
+    ratio = full["corr_static_px"] / full["corr_jitter_px"]
+    if large_share > cfg.max_large_share or (
+        math.isfinite(ratio) and not 1 / cfg.max_corr_ratio <= ratio <= cfg.max_corr_ratio
+    ):
+        raise DepthCalError(
+            f"no plane: the static residual is correlated over {full['corr_static_px']:.3g} px "
+            f"but the jitter over {full['corr_jitter_px']:.3g} px, and {large_share:.0%} of it "
+            f"varies over more than {smooth_px:.0f} px (a curved or wavy surface, several "
+            "surfaces, or a warped depth map; the stereo model has no such term): use one "
+            "flat, rigid target"
+        )
+    for name in ("corr_px",):
+        ell = full[name]
+        if not 0.5 <= ell <= R / 2.0:
+            raise DepthCalError(
+                f"{name} = {ell:.3g} px lies outside what lags up to {R} px resolve "
+                f"(0.5 to {R / 2:g} px); raise max_lag_px (and tile_px) for a wider correlation"
+            )
+    say("fit", 5, 5)
     jack = [estimate(t, full) for t in range(T)] if T >= 4 else []
     keys = ["sigma_d_px", "static_fraction", "sigma_static_px", "sigma_jitter_px", "corr_px",
             "corr_static_px", "corr_jitter_px", "white_share", "hole_rate",
@@ -707,6 +734,7 @@ def fit_depth_noise(
         "frame_plane_rms_px": math.sqrt(frame_plane_var),
         "frame_plane_expected_rms_px": math.sqrt(expect),
         "large_scale_share": large_share,
+        "jitter_without_frame_planes_px": math.sqrt(var_j_fp),
         "frame_planes_removed": bool(cfg.remove_frame_planes),
         "depth_quantum_m": float(depth_quantum_m),
         "jackknife_tiles": int(T),
