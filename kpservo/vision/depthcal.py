@@ -103,7 +103,7 @@ class DepthCalConfig:
     ransac_samples: int = 20000
     outlier_sigmas: float = 5.0
     edge_erode_px: int = 4
-    min_plane_share: float = 0.5
+    min_plane_share: float = 0.6
     max_sigma_px: float = 1.0
     smooth_corr: float = 3.0
     max_large_share: float = 0.5
@@ -174,7 +174,21 @@ class DepthCalibration:
         return self.sigma_d_px / (self.focal_px * self.baseline_m)
 
     def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
+        """Plain JSON-safe values: a figure that could not be measured (e.g. the static ℓ
+        when there is no static part, a jackknife error with too few tiles) is None, never
+        NaN."""
+
+        def clean(x):
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            if isinstance(x, list | tuple):
+                return [clean(v) for v in x]
+            if isinstance(x, bool | int | str) or x is None:
+                return x
+            x = float(x)
+            return x if math.isfinite(x) else None
+
+        out = clean(dataclasses.asdict(self))
         out["sigma_z_rel_at_1m"] = self.sigma_z_rel_at_1m
         return out
 
