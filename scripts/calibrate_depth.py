@@ -341,6 +341,14 @@ def verify_outputs(world: Path, profile: Path) -> None:
     load_profile(str(profile))
 
 
+def rel(path: Path) -> str:
+    """A path relative to the repository when inside it (results files stay portable)."""
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def table(cal, truth: dict | None) -> str:
     rows = [("sigma_d_px", cal.sigma_d_px), ("static_fraction", cal.static_fraction),
             ("corr_px", cal.corr_px), ("corr_static_px", cal.corr_static_px),
@@ -401,14 +409,14 @@ def main(argv=None) -> int:
         "plane_distance_m": args.plane_distance_m,
         "calibration": cal.to_dict(),
         "truth": truth,
-        "world_yaml": str(world),
-        "profile_yaml": str(profile),
+        "world_yaml": rel(world),
+        "profile_yaml": rel(profile),
         "world": world_fields(cal),
         "profile": profile_fields(cal),
     }
     out_json.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     print(table(cal, truth))
-    print(f"wrote {world}\n      {profile}\n      {out_json}")
+    print(f"wrote {rel(world)}\n      {rel(profile)}\n      {rel(out_json)}")
     return 0
 
 
