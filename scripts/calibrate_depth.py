@@ -153,11 +153,14 @@ def open_live(a):
     if a.sim:
         from kpservo.sim.plane import StillPlaneCamera
 
-        cam = StillPlaneCamera(
-            sim_noise(a), width=a.width, height=a.height, fovy_deg=a.sim_fovy_deg,
-            distance_m=a.sim_distance_m, tilt_deg=a.sim_tilt_deg, seed=a.seed,
-            post=not a.sim_no_post, drift_m_per_frame=a.sim_drift_m,
-        )  # fmt: skip
+        try:
+            cam = StillPlaneCamera(
+                sim_noise(a), width=a.width, height=a.height, fovy_deg=a.sim_fovy_deg,
+                distance_m=a.sim_distance_m, tilt_deg=a.sim_tilt_deg, seed=a.seed,
+                post=not a.sim_no_post, drift_m_per_frame=a.sim_drift_m,
+            )  # fmt: skip
+        except ValueError as e:
+            raise CliError(f"--sim: {e}") from e
         truth = {
             "sigma_d_px": a.sim_sigma_px,
             "static_fraction": a.sim_static,
@@ -198,7 +201,10 @@ def capture(a, progress) -> tuple[np.ndarray, object, str, float, dict | None]:
         warm = a.warmup if a.oakd else 0
         depths = []
         for k in range(warm + a.frames):
-            frame = cam.capture()
+            try:
+                frame = cam.capture()
+            except (RuntimeError, TimeoutError) as e:  # OakDError, OakDTimeout
+                raise CliError(f"capture of frame {k}: {e}") from e
             if k >= warm:
                 depths.append(frame.depth)
                 if rec is not None:

@@ -143,7 +143,8 @@ class DepthCalibration:
         corr_static_px, corr_jitter_px: ℓ of each part alone.
         white_share: share of the error variance uncorrelated between neighbours.
         scale_bias: β, or None when no true distance was given.
-        hole_rate: share of readings that are 0/NaN (all pixels, all frames).
+        hole_rate: share of readings that are 0/NaN, over the pixels read at least once
+            (pixels never read: ``masks["never_read_pixels_share"]``).
         plane: the fitted plane (normal, distance, z at the principal point, tilt, z range).
         masks: shares of the data each step kept or dropped.
         checks: the figures the refusals were decided on.
@@ -481,14 +482,17 @@ def fit_depth_noise(
     fb = float(intrinsics.fx) * cfg.baseline_m
     D = D.astype(np.float32, copy=False)
     valid = np.isfinite(D) & (D > 0)
-    hole_rate = 1.0 - float(valid.mean())
+    n_valid = valid.sum(0)
+    # Holes are counted where the camera reads at all: a pixel never read in N frames is
+    # outside the stereo overlap (the OAK-D's band on one side) or off the target, not a hole.
+    seen = n_valid > 0
+    hole_rate = float((n_fr - n_valid[seen]).sum() / max(n_fr * int(seen.sum()), 1))
     if not valid.any():
         raise DepthCalError(
             f"no depth reading in any of the {n_fr} frames (all 0/NaN): is the stereo stream "
             "on, the target within range and textured (or the IR projector on)?"
         )
     disp = np.where(valid, fb / np.where(valid, D, 1.0), np.nan).astype(np.float32)
-    n_valid = valid.sum(0)
     enough = n_valid >= max(3, math.ceil(cfg.min_valid_share * n_fr))
     if enough.sum() < 0.05 * h * w:
         raise DepthCalError(
@@ -599,8 +603,8 @@ def fit_depth_noise(
         "s2": tile_sum(ebar**2 * kf),
         "inv_n": tile_sum(inv_n),
         "q": tile_sum(q_var * nm1),
-        "zeros": tile_sum((~valid).sum(0).astype(np.float64)),
-        "pix": tile_sum(np.ones((h, w))),
+        "zeros": tile_sum(np.where(seen, n_fr - n_valid, 0).astype(np.float64)),
+        "pix": tile_sum(seen.astype(np.float64)),
     }
     # Normal equations of the final plane per tile (scale bias and its jackknife).
     basis = (u, v, np.ones_like(u))
@@ -742,6 +746,7 @@ def fit_depth_noise(
         "used_readings_share": float(M.sum() / valid.sum()),
         "spike_readings_share": float(spikes.sum() / valid.sum()),
         "outlier_pixels_share": float(bad_px.sum() / max(float(enough.sum()), 1)),
+        "never_read_pixels_share": float(1.0 - seen.mean()),
     }
     checks = {
         "plane_residual_sigma_px": sigma0,

@@ -77,6 +77,16 @@ def test_scale_bias_is_not_measured_without_a_distance():
     assert cal.to_dict()["scale_bias"] is None
 
 
+def test_pixels_never_read_are_not_holes():
+    """The OAK-D reads nothing left of its stereo overlap: that band is not the hole rate."""
+    z = np.full((200, 320), 1.0, np.float32)
+    D = _frames(z, 20)
+    D[:, :, :40] = 0
+    cal = fit_depth_noise(D, INTR)
+    assert cal.hole_rate == pytest.approx(0.05, rel=0.1)
+    assert cal.masks["never_read_pixels_share"] == pytest.approx(40 / 320)
+
+
 def test_depth_quantum_is_removed_from_the_jitter():
     """uint16 millimetres (a recording) add (Δ f b/z²)²/12 to each reading; the fit takes it
     out again when told the quantum."""

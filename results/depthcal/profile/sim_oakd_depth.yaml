@@ -1,6 +1,6 @@
 # Tracker-profile depth section of 'sim_oakd' (the TrackerProfile stereo fields), measured (not guessed) by scripts/calibrate_depth.py.
 # command: python scripts/calibrate_depth.py --sim --plane-distance-m 1.0 --name sim_oakd --no-progress
-# date: 2026-12-17 15:41 UTC; source: simulated stereo camera (sim.plane.StillPlaneCamera): plane at 1.0 m, tilt 10.0 deg, fovy 35.0 deg, a box on it, seed 0
+# date: 2026-12-17 15:44 UTC; source: simulated stereo camera (sim.plane.StillPlaneCamera): plane at 1.0 m, tilt 10.0 deg, fovy 35.0 deg, a box on it, seed 0
 # N = 30 still frames; plane at 1.005 m (z 0.923..1.103 m), tilt 10.0 deg; f = 634.3 px (depth image fx), b = 0.075 m
 # fitted (± jackknife standard error over image tiles): sigma_d 0.09951 ± 0.0013 px (sigma_z/z at 1 m 0.209 %), static share 0.6984 ± 0.0078,
 #   correlation length 6.069 ± 0.15 px (static 6.161 ± 0.23, jitter 5.868 ± 0.051), uncorrelated share 0.02018, holes 0.05 ± 0.0008
