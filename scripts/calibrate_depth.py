@@ -366,6 +366,9 @@ def table(cal, truth: dict | None) -> str:
         head += f" {'true':>8s} {'error':>8s}"
     out = [head]
     for k, v in rows:
+        if not math.isfinite(v):
+            out.append(f"{k:18s} {'n/a':>10s}  (not measurable here)")
+            continue
         line = f"{k:18s} {v:10.4g} {cal.se.get(k, float('nan')):9.2g}"
         if truth:
             t = truth.get(k.replace("_static", "").replace("_jitter", ""))
