@@ -1,4 +1,4 @@
-"""Per-step compute of the RVR+ real-time loop: LK on ~300 keypoints + RANSAC-KU + control.
+"""Per-step compute of the RVR+ real-time loop: LK on ~300 keypoints + pose estimator + control.
 
     python scripts/bench_realtime.py [--keypoints 300] [--frames 40] [--repeats 5]
                                      [--out results/bench_realtime.json]
@@ -6,11 +6,12 @@
 Frames: 640×400 RGB-D of the MuJoCo twin turning in place (rendered once, before timing: the
 rendering is the camera's job, not the loop's). One step is what AxisServo does per frame
 after acquisition: track the keypoints into the new frame (pyramidal LK + forward–backward),
-sample depth (5×5 median) and back-project, RANSAC-KU against the reference points, map the
-pose to the configuration (jitted ``to_config``), one PD step (jitted ``pd_step``).
+sample depth (5×5 median) and back-project, the pose estimator against the reference points
+(the pipeline's: RANSAC-KU, then the reprojection fit started from the KU and the last pose),
+map the pose to the configuration (jitted ``to_config``), one PD step (jitted ``pd_step``).
 
 Rows (same frames, same keypoints, measured in this run):
-  jax         the loop as shipped: JAX RANSAC-KU (PoseEstimator, --hypotheses, jitted)
+  jax         the loop as shipped: the JAX PoseEstimator (--refine, --hypotheses, jitted)
   numpy       baseline: the same step with a vectorised NumPy RANSAC-Kabsch (256 hypotheses)
   cv2_affine  baseline: the same step with cv2.estimateAffine3D (RANSAC; affine, not rigid)
 Each row: warm-up pass, then the median (and p90) over repeats × frames of the step time; the
@@ -107,8 +108,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--hypotheses", type=int, default=128, help="RANSAC hypotheses per frame")
-    ap.add_argument("--refine", default="ray", help="ray | none (pose refinement)")
-    ap.add_argument("--refine-iterations", type=int, default=2, help="Gauss–Newton steps")
+    ap.add_argument("--refine", default=PoseEstimatorConfig.refine,
+                    help="reprojection (default) | ray | none")  # fmt: skip
+    ap.add_argument("--refine-iterations", type=int, default=PoseEstimatorConfig.refine_iterations,
+                    help="Gauss–Newton / Levenberg–Marquardt steps")  # fmt: skip
     ap.add_argument("--tracker", default="lk_anchored", help="lk_anchored (default) | lk")
     ap.add_argument(
         "--no-lk-refine",
@@ -139,17 +142,18 @@ def main() -> None:
     estimator = PoseEstimator(est_cfg, intr.as_array(), seed=args.seed)
     rng = np.random.default_rng(args.seed)
 
-    def pose_jax(P, valid):
-        e = estimator(P0, P, valid)
+    def pose_jax(P, valid, uv=None, seen=None):
+        e = estimator(P0, P, valid, uv=uv, seen=seen)
         return e.R, e.t, e.inliers
 
     solvers = {
         "jax": pose_jax,
-        "numpy": lambda P, valid: numpy_ransac_kabsch(rng, P0, P, valid),
-        "cv2_affine": lambda P, valid: cv2_affine(P0, P, valid),
+        "numpy": lambda P, valid, uv=None, seen=None: numpy_ransac_kabsch(rng, P0, P, valid),
+        "cv2_affine": lambda P, valid, uv=None, seen=None: cv2_affine(P0, P, valid),
     }
 
     def one_pass(solve, timed: list | None, errors: list | None):
+        estimator.reset()  # each pass a fresh sequence (the estimator starts from its last pose)
         tracker = make_tracker(args.tracker, **tkw)
         tracker.reset(frames[0].rgb, uv0)
         pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
@@ -158,7 +162,7 @@ def main() -> None:
             t0 = time.perf_counter()
             uv, vis = tracker.step(f.rgb)
             P, valid = frame_points(f, uv, method="median", window=5)
-            R, t, inl = solve(P, valid & vis)
+            R, t, inl = solve(P, valid & vis, uv, vis)
             q = np.asarray(_to_config(space, jnp.asarray(R, jnp.float32),
                                       jnp.asarray(t, jnp.float32)))  # fmt: skip
             u, _ = pd(float(q[slot]), 1.0)
@@ -197,7 +201,7 @@ def main() -> None:
         t1 = time.perf_counter()
         P, valid = frame_points(f, uv, method="median", window=5)
         t2 = time.perf_counter()
-        R, t, _ = pose_jax(P, valid & vis)
+        R, t, _ = pose_jax(P, valid & vis, uv, vis)
         t3 = time.perf_counter()
         q = np.asarray(_to_config(space, jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)))
         pd(float(q[slot]), 1.0)

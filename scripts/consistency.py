@@ -1,9 +1,11 @@
 """Consistency of the keypoint-level engine with the pixel-level pipeline.
 
-Both fidelities run the same task on the same kind of world (T-shape, fovy 35°, slides ±8 cm,
-hinge ±120°, plane tilt ≤ 30°, OAK-D-like 2 % i.i.d. depth noise, T = 120 excitation steps,
-≤ 300 servo steps, paper gains) and are scored the same way: dims found = (d_t, d_r) == (2, 1),
-success = dims found and the TRUE final error ≤ 5 mm and ≤ 1°.
+Both fidelities run the same task on the same kind of world (the T-shape of a conf/world/
+config, ``--world``, default tshape_oakd: fovy 35°, slides ±8 cm, hinge ±120°, plane tilt ≤ 30°,
+the stereo depth camera; T = 120 excitation steps, ≤ 300 servo steps, paper gains) and are
+scored the same way: dims found = (d_t, d_r) == (2, 1), success = dims found and the TRUE final
+error ≤ 5 mm and ≤ 1°. The keypoint level uses the tracker profile measured under that world
+(conf/profile/, ``scripts/calibrate_profiles.py --world``).
 
 - Pixel level: ``kpservo.pipeline.tshape_run.run_tshape`` on seeds 0..S-1 (rendered RGB-D,
   anchored LK, SIFT goal/start matching; ~1-3 min a seed here). Rows are cached in a JSON-lines
@@ -20,6 +22,8 @@ reject equal rates (p > 0.05). Writes results/consistency.json and prints a tabl
     python scripts/consistency.py --stage pixel --seeds 8          # slow: run it in background
     python scripts/consistency.py --stage keypoint --worlds 256    # uses the cached pixel rows
     python scripts/consistency.py                                  # both
+    python scripts/consistency.py --stage keypoint --seeds 30 \
+        --pixel-from results/servo_seeds_tshape_oakd_reprojection.json  # rows of servo_seeds
 """
 
 from __future__ import annotations
@@ -38,7 +42,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-WORLD_KW = dict(fovy_deg=35.0, slide_range_m=0.08, hinge_range_deg=120.0)
 TOL_T_M = 5e-3  # success: true final translation error, metres
 TOL_R_DEG = 1.0  # success: true final rotation error, degrees
 MAX_STEPS = 300
@@ -47,20 +50,21 @@ MAX_STEPS = 300
 # ---- pixel level -------------------------------------------------------------------------
 
 
-def pixel_row(seed: int) -> dict:
+def pixel_row(seed: int, world_name: str) -> dict:
     """One end-to-end pixel-level scene (as scripts/servo_seeds.py, without the GT baseline).
 
     The identification runs first, on its own (as run_tshape would run it), so that its dims
     are known even when the servo stage refuses the identified space (d != 3 gives a
     non-square input map)."""
+    from kpservo.pipeline.appconfig import world_config
     from kpservo.pipeline.estimate import PoseEstimatorConfig
     from kpservo.pipeline.identification import IdentificationConfig, run_identification
     from kpservo.pipeline.servo import ServoConfig
     from kpservo.pipeline.tshape_run import run_tshape
     from kpservo.sim.explore import ExploreConfig, explore
-    from kpservo.sim.tshape import TShapeConfig, TShapeWorld
+    from kpservo.sim.tshape import TShapeWorld
 
-    world = TShapeConfig(seed=seed, depth_noise_kind="iid", **WORLD_KW)
+    world = world_config(world_name, seed=seed)
     est = PoseEstimatorConfig()
     ident_cfg = IdentificationConfig(estimator=est, seed=seed)
     tilt, az, yaw = (math.degrees(a) for a in world.plane_angles_rad())
@@ -109,13 +113,13 @@ def read_cache(path: Path) -> dict[int, dict]:
     return rows
 
 
-def run_pixel(seeds: list[int], cache: Path) -> list[dict]:
+def run_pixel(seeds: list[int], cache: Path, world_name: str) -> list[dict]:
     cache.parent.mkdir(parents=True, exist_ok=True)
     done = read_cache(cache)
     for s in seeds:
         if s in done:
             continue
-        row = pixel_row(s)
+        row = pixel_row(s, world_name)
         with cache.open("a") as fh:
             fh.write(json.dumps(row) + "\n")
         done[s] = row
@@ -126,13 +130,19 @@ def run_pixel(seeds: list[int], cache: Path) -> list[dict]:
 # ---- keypoint level ----------------------------------------------------------------------
 
 
-def engine_config(world_overrides: dict | None = None, *, num_keypoints: int, num_hypotheses: int):
+def engine_config(
+    world_name: str,
+    world_overrides: dict | None = None,
+    *,
+    num_keypoints: int,
+    num_hypotheses: int,
+):
     """The engine set up like the pixel pipeline (reference at q = 0, start/goal within ±0.6 of
     the ranges, T = 120, ≤ 300 steps, 5 mm / 1° success tolerances)."""
     from kpservo.batch import EngineConfig
-    from kpservo.sim.tshape import TShapeConfig
+    from kpservo.pipeline.appconfig import world_config
 
-    world = TShapeConfig(**WORLD_KW, **(world_overrides or {}))
+    world = world_config(world_name, **(world_overrides or {}))
     return EngineConfig(
         world=world, num_keypoints=num_keypoints, num_hypotheses=num_hypotheses,
         ident_steps=120, servo_steps=MAX_STEPS, ident_init_fraction=0.0,
@@ -203,6 +213,10 @@ def main() -> None:
         default="",
         help="comma-separated pixel seeds for --same-worlds (default: all)",
     )
+    ap.add_argument("--world", default="tshape_oakd", help="a conf/world/ config")
+    ap.add_argument("--pixel-from", type=Path, nargs="*", default=[],
+                    help="servo_seeds JSON files whose rows are the pixel level (instead of "
+                    "running it)")  # fmt: skip
     ap.add_argument("--profile", default="lk_anchored", help="conf/profile/<name>.yaml")
     ap.add_argument(
         "--num-keypoints",
@@ -217,33 +231,40 @@ def main() -> None:
     args = ap.parse_args()
 
     seeds = list(range(args.seeds))
-    if args.stage in ("pixel", "all"):
-        run_pixel(seeds, args.cache)
+    if args.stage in ("pixel", "all") and not args.pixel_from:
+        run_pixel(seeds, args.cache, args.world)
         if args.stage == "pixel":
             return
-    cached = read_cache(args.cache)
+    cached = read_cache(args.cache) if not args.pixel_from else {}
+    for path in args.pixel_from:
+        for r in json.loads(path.read_text())["rows"]:
+            cached[int(r["seed"])] = r
     pixel = [cached[s] for s in seeds if s in cached]
     if len(pixel) < len(seeds):
         print(f"note: {len(seeds) - len(pixel)} pixel seeds not run yet; using {len(pixel)}")
 
     from kpservo.batch.ablation import enable_compilation_cache, load_profile
+    from kpservo.pipeline.appconfig import world_config
 
     enable_compilation_cache()
     profile, profile_path = load_profile(args.profile, ROOT / "conf" / "profile")
-    cfg = engine_config(num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses)
+    cfg = engine_config(
+        args.world, num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses
+    )
     drawn = keypoint_rates(cfg, profile, args.worlds, args.key)
     same = []
     if args.same_worlds > 0:
-        from kpservo.sim.tshape import TShapeConfig
+        from kpservo.pipeline.appconfig import world_config
 
         chosen = {int(x) for x in args.same_seeds.split(",") if x.strip()}
         for r in pixel:
             if chosen and r["seed"] not in chosen:
                 continue
             tilt, az, yaw = (
-                math.degrees(a) for a in TShapeConfig(seed=r["seed"], **WORLD_KW).plane_angles_rad()
+                math.degrees(a) for a in world_config(args.world, seed=r["seed"]).plane_angles_rad()
             )
             c = engine_config(
+                args.world,
                 {"tilt_deg": tilt, "azimuth_deg": az, "yaw_deg": yaw},
                 num_keypoints=args.num_keypoints, num_hypotheses=args.num_hypotheses,
             )  # fmt: skip
@@ -261,7 +282,7 @@ def main() -> None:
         "profile": args.profile,
         "profile_file": str(profile_path.relative_to(ROOT)),
         "engine": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "world"},
-        "world": WORLD_KW | {"max_tilt_deg": 30.0, "depth_sigma_rel": 0.02},
+        "world": {"name": args.world, **dataclasses.asdict(world_config(args.world))},
         "success_tolerance": {"translation_m": TOL_T_M, "rotation_deg": TOL_R_DEG},
         "dims_correct": compare(k_dims, n_pix, drawn["dims_correct"], drawn["n"]),
         "success": compare(k_succ, n_pix, drawn["success"], drawn["n"]),

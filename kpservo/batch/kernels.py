@@ -181,14 +181,14 @@ class WorldKernels:
         state = self.world.reset(k_world)
         pts = self.observer.sample_points(k_pts, cfg.num_keypoints)
         T_cam_B0 = self.world.body_pose_cam(state)
+        # One camera per world: its static depth field, the same in the servo rollout.
+        k_cam = jax.random.fold_in(k_obs0, 1)
+        init = self.observer.init(cfg.num_keypoints, k_cam)
         if cfg.reference_frames == 1:
-            P0, valid0, obs_state = self.observer(
-                k_obs0, params.profile, T_cam_B0, pts, self.observer.init(cfg.num_keypoints)
-            )
+            P0, valid0, obs_state = self.observer(k_obs0, params.profile, T_cam_B0, pts, init)
         else:
             # I_0 as the pixel pipeline records it: the mean of K observations of the still
             # body (one camera: one static depth field; the per-frame parts average out).
-            init = self.observer.init(cfg.num_keypoints, jax.random.fold_in(k_obs0, 1))
             Ps, vs, states = jax.vmap(
                 lambda k: self.observer(k, params.profile, T_cam_B0, pts, init)
             )(jax.random.split(k_obs0, cfg.reference_frames))
@@ -198,8 +198,9 @@ class WorldKernels:
             P0 = jnp.where(valid0[:, None], P0, 0.0)
             obs_state = jax.tree.map(lambda x: x[0], states)
         fields = dict(
-            T_cam_W=state.T_cam_W, body_points=pts, q0=state.data.qpos, P0=P0, valid0=valid0
-        )
+            T_cam_W=state.T_cam_W, body_points=pts, q0=state.data.qpos, P0=P0, valid0=valid0,
+            camera_key=jax.random.key_data(k_cam),
+        )  # fmt: skip
         return _Reference(state, T_cam_B0, obs_state, k_explore, k_loop, fields)
 
     def identify(self, key: jax.Array, params: SweepParams) -> IdentResult:
@@ -348,7 +349,7 @@ class WorldKernels:
         q_start_joint = self._draw_joint(k_start)
         # The goal is only looked at, never simulated: the world's forward kinematics suffice.
         T_goal = self.world.pose_from_q(ident.T_cam_W, q_goal_joint)
-        obs0 = self.observer.init(cfg.num_keypoints)
+        obs0 = self.observer.init(cfg.num_keypoints, jax.random.wrap_key_data(ident.camera_key))
         # q*: the goal image measured against I_0 through the same observation + RANSAC path.
         obs_g = self.observer.full(k_gobs, params.profile, T_goal, ident.body_points, obs0)[:3]
         eye = Pose(jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32))

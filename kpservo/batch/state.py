@@ -30,6 +30,8 @@ class IdentResult:
         q0: (3,) true joint positions of the reference frame (m, m, rad).
         P0: (N, 3) measured reference keypoints (camera frame, metres), the observation at reset.
         valid0: (N,) bool, which of them were observed.
+        camera_key: (2,) uint32 raw key of the camera's static depth field (the servo rollout
+            sees the same camera).
         space: the identified ConfigSpace (masks; q (6,)).
         M: (6, 6) fitted input map q̇ = M u in the masked layout (identity where inactive).
         fit_ok: () bool, the input-map fit was well posed (rank, conditioning).
@@ -48,6 +50,7 @@ class IdentResult:
     q0: jnp.ndarray
     P0: jnp.ndarray
     valid0: jnp.ndarray
+    camera_key: jnp.ndarray
     space: ConfigSpace
     M: jnp.ndarray
     fit_ok: jnp.ndarray

@@ -240,8 +240,8 @@ class PoseEstimator:
             return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
         if uv is None:
             fx, fy, cx, cy = (float(x) for x in np.asarray(self.intr)[:4])
-            zs = np.where(valid, P[:, 2], 1.0)
-            uv = np.stack([fx * P[:, 0] / zs + cx, fy * P[:, 1] / zs + cy], 1)
+            Ps = np.where(valid[:, None], P, np.float32([0.0, 0.0, 1.0]))
+            uv = np.stack([fx * Ps[:, 0] / Ps[:, 2] + cx, fy * Ps[:, 1] / Ps[:, 2] + cy], 1)
         uv = np.asarray(uv, np.float32)
         if uv.shape != (n, 2):
             raise ValueError(f"uv must be ({n}, 2), got {uv.shape}")

@@ -27,6 +27,7 @@ parametrisation.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 
@@ -435,10 +436,11 @@ def test_pose_extreme_translations(angle, scale, seed):
 
 # ---- the pipeline's PoseEstimator -------------------------------------------------------
 
-_EST_CFG = PoseEstimatorConfig()  # 256 hypotheses, τ = 2 cm, ≥ 8 inliers, ray refinement
+_EST_CFG = PoseEstimatorConfig()  # 256 hypotheses, τ = 2 cm, ≥ 8 inliers, reprojection fit
 _INTRINSICS = np.array([600.0, 600.0, 320.0, 240.0])
 
 
+@pytest.mark.parametrize("refine", ["reprojection", "none"])
 @fuzz_settings(EXAMPLES["pose_estimator"])
 @given(
     ps=point_sets(in_front=True),
@@ -446,22 +448,25 @@ _INTRINSICS = np.array([600.0, 600.0, 320.0, 240.0])
     seed=seeds,
     nan_valid=st.integers(0, 2),
 )
-def test_pose_estimator_fuzz(ps, values, seed, nan_valid):
+def test_pose_estimator_fuzz(refine, ps, values, seed, nan_valid):
     """PoseEstimator on N_POINTS rows (padded to its 64 bucket): finite; invalid slots (and
     valid rows holding NaN) change nothing; ok False with no inliers and the identity for
     degenerate sets. Clean, well-spread data is recovered at every scale even with the fixed
     2 cm threshold: the local-optimisation refit on the consensus set is exact whether
     everything is an inlier (tiny scenes) or the float32 rounding of a 1e4 m scene (~1 mm)
-    stays below τ."""
+    stays below τ. The reprojection fit (the default) needs a camera's world: recovery is
+    checked for it on scenes from 1 cm to 100 m (points nearer than 1 mm to the camera are not
+    used by it), the invariants everywhere."""
+    cfg = dataclasses.replace(_EST_CFG, refine=refine)
     rng = np.random.default_rng(seed)
     drop = np.zeros(N_POINTS, bool)
     drop[rng.permutation(np.flatnonzero(ps.valid))[:nan_valid]] = True
     P0 = fill_rows(ps.P, ~ps.valid, values, seed)
     P = fill_rows(ps.Q, ~ps.valid, values, seed + 1)
     P[drop, 0] = np.nan
-    est = PoseEstimator(_EST_CFG, _INTRINSICS, seed=seed % 1000)(P0, P, ps.valid)
+    est = PoseEstimator(cfg, _INTRINSICS, seed=seed % 1000)(P0, P, ps.valid)
     keep = ps.valid & ~drop
-    clean = PoseEstimator(_EST_CFG, _INTRINSICS, seed=seed % 1000)(
+    clean = PoseEstimator(cfg, _INTRINSICS, seed=seed % 1000)(
         np.where(keep[:, None], ps.P, 0.0), np.where(keep[:, None], ps.Q, 0.0), keep
     )
     assert_trees_equal(
@@ -483,7 +488,12 @@ def test_pose_estimator_fuzz(ps, values, seed, nan_valid):
         np.testing.assert_array_equal(est.R, np.eye(3))
         np.testing.assert_array_equal(est.t, np.zeros(3))
         return
-    if keep.sum() >= _EST_CFG.min_inliers and spread_ratio(ps.P[keep]) >= 2 * MIN_SPREAD:
+    in_camera_range = refine != "reprojection" or 1e-2 <= ps.scale <= 1e2
+    if (
+        keep.sum() >= _EST_CFG.min_inliers
+        and spread_ratio(ps.P[keep]) >= 2 * MIN_SPREAD
+        and in_camera_range
+    ):
         event("well posed: recovery checked")
         assert est.ok
         rot_tol, t_tol = _fit_tolerances(ps.P[keep], ps.extent)
