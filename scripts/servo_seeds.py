@@ -49,6 +49,11 @@ def main() -> None:
     ap.add_argument("--world", default="tshape_oakd", help="a conf/world/ config name")
     ap.add_argument("--refine", choices=REFINE_MODES, default=PoseEstimatorConfig.refine)
     ap.add_argument(
+        "--reference-passes", type=int, default=IdentificationConfig.reference_passes,
+        help="identify.reference_passes (0 for a camera whose depth error has no static part, "
+        "e.g. tshape_correlated)",
+    )  # fmt: skip
+    ap.add_argument(
         "--tol-t-mm", type=float, default=5.0, help="acceptance: true translation error"
     )
     ap.add_argument("--tol-r-deg", type=float, default=1.0, help="acceptance: true rotation error")
@@ -62,7 +67,8 @@ def main() -> None:
         est = PoseEstimatorConfig(refine=args.refine)
         t0 = time.perf_counter()
         try:
-            run = run_tshape(world, IdentificationConfig(estimator=est, seed=seed),
+            run = run_tshape(world, IdentificationConfig(estimator=est, seed=seed,
+                                                       reference_passes=args.reference_passes),
                              ServoConfig(estimator=est, seed=seed))  # fmt: skip
         except (ValueError, RuntimeError) as exc:  # a failed scene is a failed row, not a crash
             row = {"seed": seed, "error": f"{type(exc).__name__}: {exc}", "success": False,
@@ -110,6 +116,7 @@ def main() -> None:
     summary = {
         "world": args.world,
         "refine": args.refine,
+        "reference_passes": args.reference_passes,
         "seeds": args.seeds,
         "dims_correct": int(sum(r["dims_correct"] for r in rows)),
         "success": int(sum(r["success"] for r in rows)),

@@ -24,6 +24,9 @@ from kpservo.pipeline.tshape_run import SceneConfig
 from kpservo.sim.explore import ExploreConfig
 from kpservo.sim.tshape import TShapeConfig
 
+_EST = PoseEstimatorConfig()  # the estimator's defaults (written in pipeline/estimate.py only)
+_IDENT = IdentificationConfig()  # the identification's (pipeline/identification.py)
+
 
 @dataclasses.dataclass
 class WorldConf:
@@ -110,13 +113,19 @@ class ControllerConf:
 
 @dataclasses.dataclass
 class EstimatorConf:
-    num_hypotheses: int = 256  # RANSAC minimal samples per frame
-    threshold_m: float = PoseEstimatorConfig.threshold_m  # inlier distance on the 3-D residual, m
-    min_inliers: int = 8  # fewer = untrustworthy pose
-    refine: str = "ray"  # "ray" (covariance-weighted Gauss–Newton) or "none" (plain KU)
-    depth_sigma_rel: float = 0.02  # depth σ/z assumed by the refinement
-    pixel_sigma_px: float = 0.5  # keypoint σ assumed by the refinement
-    max_refine_deg: float = 1.5  # refined pose kept only if it turns RANSAC's by less than this
+    """The pose estimator (``kpservo.pipeline.estimate.PoseEstimatorConfig``: its defaults)."""
+
+    num_hypotheses: int = _EST.num_hypotheses  # RANSAC minimal samples per frame
+    threshold_m: float = _EST.threshold_m  # inlier distance on the 3-D residual, m
+    min_inliers: int = _EST.min_inliers  # fewer = untrustworthy pose
+    refine: str = _EST.refine  # "reprojection" (default), "ray" (3-D GN) or "none" (plain KU)
+    depth_sigma_rel: float = _EST.depth_sigma_rel  # "ray": depth σ/z assumed
+    pixel_sigma_px: float = _EST.pixel_sigma_px  # keypoint σ assumed by the refinements
+    max_refine_deg: float = _EST.max_refine_deg  # "ray": largest turn of a refined pose
+    refine_iterations: int = _EST.refine_iterations  # GN / LM steps
+    prior_sigma_rel: float = _EST.prior_sigma_rel  # "reprojection": weakest depth prior, σ/z
+    cauchy_px: float = _EST.cauchy_px  # "reprojection": Cauchy kernel scale, pixels
+    inlier_px: float = _EST.inlier_px  # "reprojection": inlier gate on the pixel residual
 
     def build(self) -> PoseEstimatorConfig:
         return PoseEstimatorConfig(**dataclasses.asdict(self))
@@ -140,6 +149,10 @@ class IdentifyConf:
     ratio_threshold: float = 10.0  # σ_d/σ_{d+1} rank threshold (paper)
     translation_origin: str = "pivot"  # "pivot" (default) or "raw" (paper's KU translation)
     robust_fit: bool = False  # Huber fit of M
+    still_frames: int = _IDENT.still_frames  # frames of the still body averaged into I_0
+    # re-measurements of the reference depth through the poses (0 for a camera whose depth
+    # error has no static part, e.g. world=tshape_correlated)
+    reference_passes: int = _IDENT.reference_passes
     save: str | None = "identification.npz"  # where to save (relative to the run dir)
 
 
@@ -201,6 +214,8 @@ def build(cfg) -> dict:
         ratio_threshold=c.identify.ratio_threshold,
         translation_origin=c.identify.translation_origin,
         robust_fit=c.identify.robust_fit,
+        still_frames=c.identify.still_frames,
+        reference_passes=c.identify.reference_passes,
         seed=c.world.seed,
     )
     servo = ServoConfig(
