@@ -286,14 +286,26 @@ def estimate_depth_registration(
     truncate_px: float = 10.0,
     max_edge_points: int = 20000,
     seed: int = 0,
+    min_gain_px: float = 0.5,
+    min_gain_rel: float = 0.1,
 ) -> tuple[DepthRegistration, dict]:
-    """Fit a DepthRegistration by aligning depth edges to colour edges (chamfer matching).
+    """Fit a DepthRegistration by aligning depth edges to colour edges (chamfer matching),
+    and keep it only where it clearly beats the identity.
 
     The occluding contours of the depth map must fall on intensity edges of the colour image
     (Canny); the cost is the mean truncated distance from each mapped depth-edge pixel to the
     nearest colour edge (distance transform), summed over the given frames. Grid search over
     (s, du, dv), coarse (0.02, 4 px) then fine (0.005, 1 px) around the best. No ground truth
     is used: this is self-calibration from the sequence's own frames.
+
+    The gate: the chamfer cost is flat to within a few hundredths of a pixel around the right
+    answer on data that is already registered (Canny and the depth contours do not sit on the
+    same pixel to better than ~1 px), so the free fit wanders there (a 0.5 % scale, a 3 px
+    shift) for no gain. The fitted map is returned only when it lowers the cost below the
+    identity's by at least ``min_gain_px`` and by at least ``min_gain_rel`` of the identity's
+    cost; otherwise the identity is. Measured on redkitchen (7-Scenes, unregistered Kinect v1)
+    windows 300-349, 600-649, 900-949: gains 1.41, 1.48, 2.04 px (21-31 %); the same frames
+    after warping their depth by the fitted map (registered data): gains 0.00-0.01 px.
 
     Args:
         rgbs: list of (H, W, 3) uint8; depths: list of (H, W) metres (same frames).
@@ -302,11 +314,18 @@ def estimate_depth_registration(
         truncate_px: distances are clipped here, so colour texture absent from depth costs
             no more than a constant.
         max_edge_points: per frame, a seeded random subset of depth-edge pixels.
+        min_gain_px, min_gain_rel: the gate (above); 0 and 0 accept any fit.
 
     Returns:
-        (registration, info) with info = {"cost": best cost (px), "cost_identity": cost at
-        the identity (px), "num_edge_points": ...}.
+        (registration, info) with info = {"cost": cost of the returned map (px),
+        "cost_identity": cost at the identity (px), "num_edge_points": ..., "accepted":
+        whether the fitted map beat the gate, "fitted": {"scale", "du", "dv", "cost"} of the
+        fit, accepted or not}.
     """
+    if not (min_gain_px >= 0 and min_gain_rel >= 0):
+        raise ValueError(
+            f"min_gain_px and min_gain_rel must be >= 0, got {min_gain_px}, {min_gain_rel}"
+        )
     if len(rgbs) != len(depths) or not rgbs:
         raise ValueError("need the same positive number of colour and depth images")
     rng = np.random.default_rng(seed)
@@ -359,5 +378,16 @@ def estimate_depth_registration(
         np.arange(du0 - 4, du0 + 4 + 1e-9, 1.0),
         np.arange(dv0 - 4, dv0 + 4 + 1e-9, 1.0),
     )
-    info = {"cost": c1, "cost_identity": cost(1.0, 0.0, 0.0), "num_edge_points": n_pts}
+    c_id = cost(1.0, 0.0, 0.0)
+    gain = c_id - c1
+    accepted = bool(gain >= min_gain_px and gain >= min_gain_rel * c_id)
+    info = {
+        "cost": c1 if accepted else c_id,
+        "cost_identity": c_id,
+        "num_edge_points": n_pts,
+        "accepted": accepted,
+        "fitted": {"scale": round(s1, 4), "du": du1, "dv": dv1, "cost": c1},
+    }
+    if not accepted:
+        return DepthRegistration(), info
     return DepthRegistration(round(s1, 4), du1, dv1), info

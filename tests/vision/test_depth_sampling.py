@@ -161,6 +161,63 @@ def test_registration_is_recovered_from_edges():
     assert info["cost"] < info["cost_identity"]
 
 
+def _boxes_scene(rng, h, w, reg: DepthRegistration, intr: Intrinsics):
+    """(rgb, depth): depth boxes on a far wall, the colour image's boxes at ``reg`` of them,
+    plus colour texture (lines) that depth does not see."""
+    d = np.full((h, w), 3.0, np.float32)
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    for _ in range(12):
+        p0 = tuple(int(x) for x in rng.integers(0, [w, h]))
+        p1 = tuple(int(x) for x in rng.integers(0, [w, h]))
+        cv2.line(rgb, p0, p1, tuple(int(x) for x in rng.integers(0, 256, 3)), 1)
+    for _ in range(6):
+        u0, v0 = rng.integers(20, w - 80), rng.integers(20, h - 70)
+        bw, bh = rng.integers(25, 60), rng.integers(25, 50)
+        d[v0 : v0 + bh, u0 : u0 + bw] = rng.uniform(1.0, 2.5)
+        c = reg.depth_to_colour(np.array([[u0, v0], [u0 + bw - 1, v0 + bh - 1]]), intr)
+        grey = int(rng.choice([30, 230]))  # a clear edge against the wall's 128
+        cv2.rectangle(
+            rgb, tuple(np.rint(c[0]).astype(int)), tuple(np.rint(c[1]).astype(int)), (grey,) * 3, -1
+        )
+    return rgb, d
+
+
+def test_registered_data_comes_out_unshifted():
+    """Depth edges already on the colour edges (TUM-style registered data): the free fit may
+    wander by a fraction of a pixel of cost, the gate returns the identity."""
+    h, w = 240, 320
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, w, h)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        rgbs, depths = zip(*(_boxes_scene(rng, h, w, DepthRegistration(), intr) for _ in range(3)))
+        reg, info = estimate_depth_registration(list(rgbs), list(depths), intr)
+        assert reg.is_identity, (reg, info)
+        assert not info["accepted"] and info["cost"] == info["cost_identity"]
+        assert info["cost_identity"] - info["fitted"]["cost"] < 0.5
+        d = depths[0]
+        np.testing.assert_array_equal(reg.warp_depth(d, intr), d)
+
+
+def test_unregistered_data_passes_the_gate():
+    h, w = 240, 320
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, w, h)
+    truth = DepthRegistration(0.9, -5.0, -2.0)
+    rng = np.random.default_rng(5)
+    rgbs, depths = zip(*(_boxes_scene(rng, h, w, truth, intr) for _ in range(3)))
+    reg, info = estimate_depth_registration(list(rgbs), list(depths), intr)
+    assert info["accepted"], info
+    assert reg.scale == pytest.approx(0.9, abs=0.011) and reg.du == pytest.approx(-5.0, abs=1.5)
+    # A gate set above the measured gain refuses the same fit.
+    gain = info["cost_identity"] - info["cost"]
+    reg2, info2 = estimate_depth_registration(
+        list(rgbs), list(depths), intr, min_gain_px=gain + 0.1
+    )
+    assert reg2.is_identity and not info2["accepted"]
+    assert info2["fitted"] == info["fitted"]
+    with pytest.raises(ValueError):
+        estimate_depth_registration(list(rgbs), list(depths), intr, min_gain_rel=-1.0)
+
+
 def test_depth_edges_mark_the_near_side():
     d = np.full((10, 10), 2.0, np.float32)
     d[:, :5] = 1.0
