@@ -1,7 +1,9 @@
 # Relative pose of every frame of an RGB-D folder w.r.t. its first frame (experiments/relative_pose.py).
 # Schema, types and per-field comments: RelativePoseConf in experiments/relative_pose.py
-# (a typo or a wrong type fails at start-up). Defaults chosen by measurement on sub-windows and
-# strides of redkitchen-300-349; see docs/architecture.md.
+# (a typo or a wrong type fails at start-up). Defaults chosen by measurement on all three
+# windows in ../shared/data (redkitchen 300-349, 600-649, 900-949), judged on the worst of the
+# six per-window ratios to the baseline; the evidence is in docs/architecture.md
+# ("Relative pose on real frames").
 defaults:
   - relative_pose_schema
   - _self_
@@ -13,6 +15,7 @@ last: null
 stride: 1
 mode: auto             # direct | chain | auto (direct, chain when frame 0 gives < chain_min_inliers)
 chain_min_inliers: 30
+estimator: reprojection  # reprojection (2D-3D fit, geometry.reprojection) | ku (RANSAC-KU + refine)
 
 matcher:
   name: xfeat            # sift | orb | xfeat | xfeat+lighterglue
@@ -22,18 +25,20 @@ matcher:
   top_k: 2048
 
 depth:
-  method: bilinear
+  method: nearest      # on the registered depth map (nearest-neighbour warp)
   window: 5
-  edge_threshold: 0.03
+  edge_threshold: 0.03 # bilinear/median only
   min_depth: 0.3
   max_depth: 4.0
 
 registration:
-  mode: auto           # fit depth->colour similarity to this sequence's own edges
+  mode: auto           # fit depth->colour similarity to this sequence's own edges ...
   scale: 1.0
   du: 0.0
   dv: 0.0
   num_frames: 5
+  min_gain_px: 0.5     # ... kept only if it lowers the edge cost by >= 0.5 px
+  min_gain_rel: 0.1    # ... and by >= 10 % of the identity's cost (else: identity)
 
 ransac:
   num_hypotheses: 512
@@ -41,7 +46,15 @@ ransac:
   min_inliers: 6
   seed: 0
 
-refine:                # ray-aware Gauss-Newton on the RANSAC inliers
+reprojection:          # estimator=reprojection
+  sigma_px: 0.5
+  prior_sigma_rel: 0.0015 # frame k's depth as a strong prior (0.03 .. 0.0002 measured)
+  cauchy_px: 2.0
+  inlier_px: 3.0
+  iterations: 8
+  use_prev: true
+
+refine:                # estimator=ku: ray-aware Gauss-Newton on the RANSAC inliers
   enabled: true
   sigma_px: 1.0
   depth_k: 0.003

@@ -2,23 +2,29 @@
 
     python experiments/relative_pose.py data_dir=../shared/data/redkitchen-300-349 [key=value ...]
 
-Per frame k: match frame 0 ↔ frame k (per-frame matcher), sample depth at both keypoint sets,
-back-project, RANSAC-Kabsch (kpservo.geometry.ransac_kabsch), compare with the folder's poses
-(camera-to-world; the pose of k relative to s is ``inv(pose_k) @ pose_s``).
+Per frame k: match frame s = 0 ↔ frame k (per-frame matcher), sample depth at both keypoint
+sets, estimate the pose, compare with the folder's poses (camera-to-world; the pose of k
+relative to s is ``inv(pose_k) @ pose_s``).
 
 Two estimators run side by side on the same frames:
 
 - ``baseline``: SIFT + Lowe ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch, colour
-  and depth taken as registered (what a plain pipeline does);
-- ours (config below, defaults picked by measurement, see docs/architecture.md): depth
-  registered to colour by a similarity fitted to the sequence's own edges (no ground truth),
-  then matcher + depth sampling with straddle rejection + RANSAC-Kabsch, direct to frame 0,
-  falling back to chaining through the previous frame when frame 0 has too few inliers, and
-  a ray-aware Gauss–Newton refinement on the RANSAC inliers.
+  and depth taken as registered (what a plain pipeline does; fixed, not configurable);
+- ours (config below, defaults picked by measurement on all three redkitchen windows, see
+  docs/architecture.md): depth registered to colour by a similarity fitted to the sequence's
+  own edges where that fit clearly beats the identity (no ground truth), matcher + bilinear
+  depth with straddle rejection, then ``estimator=reprojection``:
+  ``kpservo.geometry.reprojection.estimate_pose_reprojection`` with the 3D points of frame s,
+  the keypoints of frame k and frame k's depth at them as the prior (RANSAC-KU for inliers
+  and a start, Levenberg–Marquardt on the reprojection error started from the KU pose and
+  the previous frame's pose, inliers re-chosen in the image). Direct to frame 0, falling back
+  to chaining through the previous frame when frame 0 has too few inliers.
+  ``estimator=ku`` is the previous default (RANSAC-KU + ray-aware Gauss–Newton).
 
 Writes into the Hydra run dir: ``metrics.json`` (``rotation_error_deg`` and
 ``translation_error_m``, each ``{median, p90}`` over frames 1..T-1, for ours; the same for
-``baseline``; their ratios), ``per_frame.csv`` and ``errors.png``.
+``baseline``; their ratios ``ratio_to_baseline``; the registration's fit and gate),
+``per_frame.csv`` and ``errors.png``.
 """
 
 from __future__ import annotations
@@ -38,8 +44,9 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, OmegaConf
 
-from kpservo.geometry import ransac_kabsch
+from kpservo.geometry import Pose, ransac_kabsch
 from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
+from kpservo.geometry.reprojection import ReprojectionNoise, estimate_pose_reprojection
 from kpservo.vision.camera import (
     DepthRegistration,
     Intrinsics,
@@ -69,7 +76,7 @@ class MatcherConf:
 
 @dataclasses.dataclass
 class DepthConf:
-    method: str = "bilinear"  # nearest | bilinear | median
+    method: str = "nearest"  # nearest | bilinear | median (on the registered depth)
     window: int = 5  # median window, pixels (odd)
     edge_threshold: float | None = 0.03  # straddle rejection, relative depth spread; null = off
     min_depth: float = 0.3  # metres; readings outside [min, max] are invalid
@@ -83,6 +90,8 @@ class RegistrationConf:
     du: float = 0.0  # manual: pixels
     dv: float = 0.0
     num_frames: int = 5  # auto: frames (evenly spread over the window) used for the fit
+    min_gain_px: float = 0.5  # auto: keep the fit only if it lowers the edge cost by this (px)
+    min_gain_rel: float = 0.1  # auto: ... and by this fraction of the identity's cost
 
 
 @dataclasses.dataclass
@@ -104,6 +113,18 @@ class RefineConf:
 
 
 @dataclasses.dataclass
+class ReprojectionConf:
+    # kpservo.geometry.reprojection.estimate_pose_reprojection: reference 3D points of frame s,
+    # keypoints of frame k, frame k's depth at them as a weak prior.
+    sigma_px: float = 0.5  # keypoint noise, pixels
+    prior_sigma_rel: float = 0.0015  # σ/z of frame k's depth as a prior (strong: see docs)
+    cauchy_px: float = 2.0  # scale of the Cauchy kernel on the pixel residual, pixels
+    inlier_px: float = 3.0  # reprojection residual below which a match is an inlier, pixels
+    iterations: int = 8  # Levenberg–Marquardt steps of each fit
+    use_prev: bool = True  # start also from the previous frame's pose (direct pairs)
+
+
+@dataclasses.dataclass
 class RelativePoseConf:
     data_dir: str = MISSING  # folder in the 7-Scenes / tsdf-fusion layout
     depth_scale: float = 1e-3  # metres per raw depth unit (7-Scenes: millimetres)
@@ -112,11 +133,13 @@ class RelativePoseConf:
     stride: int = 1  # use every stride-th frame
     mode: str = "auto"  # direct (to frame 0) | chain (to the previous frame) | auto
     chain_min_inliers: int = 30  # auto: fewer direct inliers than this -> chain instead
+    estimator: str = "reprojection"  # reprojection (2D-3D fit) | ku (RANSAC-KU + refine below)
     matcher: MatcherConf = dataclasses.field(default_factory=MatcherConf)
     depth: DepthConf = dataclasses.field(default_factory=DepthConf)
     registration: RegistrationConf = dataclasses.field(default_factory=RegistrationConf)
     ransac: RansacConf = dataclasses.field(default_factory=RansacConf)
     refine: RefineConf = dataclasses.field(default_factory=RefineConf)
+    reprojection: ReprojectionConf = dataclasses.field(default_factory=ReprojectionConf)
     baseline: bool = True  # also run the plain SIFT baseline on the same frames
     plot: bool = True  # write errors.png
 
@@ -163,6 +186,57 @@ def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacCon
         lo_iterations=rc.lo_iterations,
         min_inliers=rc.min_inliers,
     )
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(res.pose.R, np.float64)
+    T[:3, 3] = np.asarray(res.pose.t, np.float64)
+    return T, np.asarray(res.inliers)[:n], bool(res.ok)
+
+
+@jax.jit(static_argnames=("num_hypotheses", "lo_iterations", "min_inliers", "iterations"))
+def _reprojection(
+    key, P, uv, z, valid, intr, prev_R, prev_t, prev_ok, noise, threshold, inlier_px, **static
+):
+    return estimate_pose_reprojection(
+        key, P, uv, z, valid, intr, Pose(prev_R, prev_t), prev_ok, noise=noise,
+        threshold=threshold, inlier_px=inlier_px, **static,
+    )  # fmt: skip
+
+
+def fit_pose_reprojection(
+    key,
+    P_ref: np.ndarray,
+    uv: np.ndarray,
+    z: np.ndarray,
+    valid: np.ndarray,
+    intr: Intrinsics,
+    prev: np.ndarray | None,
+    rc: RansacConf,
+    pc: ReprojectionConf,
+):
+    """estimate_pose_reprojection on padded arrays.
+
+    P_ref: (N, 3) metres, 3D points of frame s; uv: (N, 2) pixels, their keypoints in frame k;
+    z: (N,) metres, frame k's depth at uv (0 = none: the match still counts in the pixel fit);
+    valid: (N,) bool (P_ref has depth); prev: (4, 4) an extra start, or None.
+    Returns (T (4, 4) float64 mapping frame-s points into frame k, inliers (N,), ok)."""
+    n = P_ref.shape[0]
+    m = max(_PAD, -(-n // _PAD) * _PAD)
+    Pp = np.zeros((m, 3), np.float32)
+    uvp = np.zeros((m, 2), np.float32)
+    zp = np.zeros(m, np.float32)
+    vp = np.zeros(m, bool)
+    Pp[:n], uvp[:n], zp[:n], vp[:n] = P_ref, uv, z, valid
+    T0 = np.eye(4) if prev is None else prev
+    res = _reprojection(
+        key, jnp.asarray(Pp), jnp.asarray(uvp), jnp.asarray(zp), jnp.asarray(vp),
+        jnp.asarray([intr.fx, intr.fy, intr.cx, intr.cy], jnp.float32),
+        jnp.asarray(T0[:3, :3], jnp.float32), jnp.asarray(T0[:3, 3], jnp.float32),
+        jnp.asarray(prev is not None),
+        ReprojectionNoise.default(pc.sigma_px, pc.prior_sigma_rel, pc.cauchy_px),
+        jnp.float32(rc.threshold_m), jnp.float32(pc.inlier_px),
+        num_hypotheses=rc.num_hypotheses, lo_iterations=rc.lo_iterations,
+        min_inliers=rc.min_inliers, iterations=pc.iterations,
+    )  # fmt: skip
     T = np.eye(4)
     T[:3, :3] = np.asarray(res.pose.R, np.float64)
     T[:3, 3] = np.asarray(res.pose.t, np.float64)
@@ -241,13 +315,15 @@ class Estimator:
     mode: str = "direct"
     chain_min_inliers: int = 30
     refine: RefineConf | None = None
+    reprojection: ReprojectionConf | None = None  # set: the 2D-3D fit instead of KU + refine
 
     def prepare(self, frame):
         depth = self.registration.warp_depth(frame.depth, self.depth_intrinsics)
         return self.matcher.detect(frame.rgb), depth
 
-    def pair(self, key, a, b):
-        """(features, depth) of frames a and b -> (T_b_a (4, 4), num_inliers, num_matches, ok)."""
+    def pair(self, key, a, b, prev=None):
+        """(features, depth) of frames a and b -> (T_b_a (4, 4), num_inliers, num_matches, ok);
+        prev: (4, 4) a guess of T_b_a (the reprojection fit's second start) or None."""
         fa, da = a
         fb, db = b
         m = self.matcher.match_features(fa, fb)
@@ -256,6 +332,13 @@ class Estimator:
         za, va = sample_depth(da, m.kpts0, **self.depth_kwargs)
         zb, vb = sample_depth(db, m.kpts1, **self.depth_kwargs)
         Pa, _ = back_project(m.kpts0, za, self.intrinsics)
+        if self.reprojection is not None:
+            pc = self.reprojection
+            T, inl, ok = fit_pose_reprojection(
+                key, Pa, m.kpts1, np.where(vb, zb, 0.0), va, self.intrinsics,
+                prev if pc.use_prev else None, self.ransac, pc,
+            )  # fmt: skip
+            return T, int(inl.sum()), len(m), ok
         Pb, _ = back_project(m.kpts1, zb, self.intrinsics)
         T, inl, ok = fit_pose(key, Pa, Pb, va & vb, self.ransac)
         if ok and self.refine is not None and self.refine.enabled:
@@ -280,7 +363,9 @@ class Estimator:
                 T, n_in, n_m, ok = self.pair(key, prep[k - 1], prep[k])
                 T, chained = T @ out[k - 1]["T"], True
             else:
-                T, n_in, n_m, ok = self.pair(key, prep[0], prep[k])
+                last = out[k - 1]
+                prev = last["T"] if k > 1 and last["ok"] else None
+                T, n_in, n_m, ok = self.pair(key, prep[0], prep[k], prev)
                 if self.mode == "auto" and k > 1 and (not ok or n_in < self.chain_min_inliers):
                     key2 = jax.random.fold_in(key, 1)
                     T2, n2, m2, ok2 = self.pair(key2, prep[k - 1], prep[k])
@@ -325,7 +410,11 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
         n = len(frames)
         pick = np.unique(np.linspace(0, n - 1, min(rc.num_frames, n)).round().astype(int))
         reg, fit = estimate_depth_registration(
-            [frames[i].rgb for i in pick], [frames[i].depth for i in pick], folder.intrinsics
+            [frames[i].rgb for i in pick],
+            [frames[i].depth for i in pick],
+            folder.intrinsics,
+            min_gain_px=rc.min_gain_px,
+            min_gain_rel=rc.min_gain_rel,
         )
         info.update(fit)
     else:
@@ -348,6 +437,8 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
         min_depth=dc.min_depth,
         max_depth=dc.max_depth,
     )
+    if cfg.estimator not in ("reprojection", "ku"):
+        raise ValueError(f"estimator must be reprojection or ku, got {cfg.estimator!r}")
     if cfg.mode not in ("direct", "chain", "auto"):
         raise ValueError(f"mode must be direct, chain or auto, got {cfg.mode!r}")
     est = Estimator(
@@ -360,6 +451,7 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
         cfg.mode,
         cfg.chain_min_inliers,
         cfg.refine,
+        cfg.reprojection if cfg.estimator == "reprojection" else None,
     )
     return est, info
 

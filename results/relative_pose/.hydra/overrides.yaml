@@ -1,1 +1,0 @@
-- data_dir=../shared/data/redkitchen-300-349
