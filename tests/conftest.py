@@ -23,3 +23,19 @@ def redkitchen_dir() -> Path:
             "(../shared/data is only beside the dev checkout and in CI)"
         )
     return REDKITCHEN
+
+
+# The three windows of the same kitchen that every relative-pose change is judged on.
+REDKITCHEN_WINDOWS = ("redkitchen-300-349", "redkitchen-600-649", "redkitchen-900-949")
+
+
+@pytest.fixture(scope="session", params=REDKITCHEN_WINDOWS)
+def redkitchen_window(request) -> Path:
+    """Each real RGB-D window in turn; skips (with the reason) where it is absent."""
+    path = SHARED_DATA / request.param
+    if not path.is_dir():
+        pytest.skip(
+            f"real RGB-D window not found at {path} "
+            "(../shared/data is only beside the dev checkout and in CI)"
+        )
+    return path
