@@ -1,0 +1,1 @@
+- data_dir=../shared/data/redkitchen-300-349

@@ -1,0 +1,1 @@
+- data_dir=../shared/data/redkitchen-600-649
