@@ -19,7 +19,7 @@ Two estimators run side by side on the same frames:
   and a start, Levenberg–Marquardt on the reprojection error started from the KU pose and
   the previous frame's pose, inliers re-chosen in the image). Direct to frame 0, falling back
   to chaining through the previous frame when frame 0 has too few inliers.
-  ``estimator=ku`` is the previous default (RANSAC-KU + ray-aware Gauss–Newton).
+  ``estimator=ku depth.method=bilinear`` is the previous default (RANSAC-KU + ray GN).
 
 Writes into the Hydra run dir: ``metrics.json`` (``rotation_error_deg`` and
 ``translation_error_m``, each ``{median, p90}`` over frames 1..T-1, for ours; the same for
