@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/relative_pose
+    dir: results/relative_pose/redkitchen-900-949
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -110,14 +110,14 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/relative_pose
+    - hydra.run.dir=results/relative_pose/redkitchen-900-949
     - hydra.mode=RUN
     task:
-    - data_dir=../shared/data/redkitchen-300-349
+    - data_dir=../shared/data/redkitchen-900-949
   job:
     name: relative_pose
     chdir: null
-    override_dirname: data_dir=../shared/data/redkitchen-300-349
+    override_dirname: data_dir=../shared/data/redkitchen-900-949
     id: ???
     num: ???
     config_name: relative_pose
@@ -131,18 +131,18 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /work/wt-real
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/conf
+    - path: /work/wt-real/conf
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/relative_pose
+    output_dir: /work/wt-real/results/relative_pose/redkitchen-900-949
     choices:
       hydra/env: default
       hydra/callbacks: null

@@ -1,10 +1,11 @@
-data_dir: ../shared/data/redkitchen-300-349
+data_dir: ../shared/data/redkitchen-600-649
 depth_scale: 0.001
 first: null
 last: null
 stride: 1
 mode: auto
 chain_min_inliers: 30
+estimator: reprojection
 matcher:
   name: xfeat
   ratio: 0.85
@@ -12,7 +13,7 @@ matcher:
   max_features: 0
   top_k: 2048
 depth:
-  method: bilinear
+  method: nearest
   window: 5
   edge_threshold: 0.03
   min_depth: 0.3
@@ -23,6 +24,8 @@ registration:
   du: 0.0
   dv: 0.0
   num_frames: 5
+  min_gain_px: 0.5
+  min_gain_rel: 0.1
 ransac:
   num_hypotheses: 512
   threshold_m: 0.02
@@ -35,5 +38,12 @@ refine:
   depth_k: 0.003
   iterations: 5
   huber: 2.0
+reprojection:
+  sigma_px: 0.5
+  prior_sigma_rel: 0.0015
+  cauchy_px: 2.0
+  inlier_px: 3.0
+  iterations: 8
+  use_prev: true
 baseline: true
 plot: true
