@@ -245,7 +245,8 @@ class ReprojectionEstimate:
         ku_pose: the RANSAC-KU pose (the 3-D fit), for comparison.
         ku_ok: () bool, RANSAC-KU's own verdict.
         start: () int32, the start that won the first fit (0 = RANSAC-KU, 1 = ``prev``).
-        ok: () bool, at least ``min_inliers`` inliers and everything finite.
+        ok: () bool, at least ``min_inliers`` inliers that are not (nearly) collinear, and
+            everything finite.
     """
 
     pose: Pose
@@ -381,7 +382,15 @@ def estimate_pose_reprojection(
     r, front = residual_px(r2.pose)
     inl = valid & front & (r < inlier_px)
     num = jnp.sum(inl).astype(jnp.int32)
-    ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4))
+    # A pose needs inliers that span at least a line's worth more than a point: the second
+    # principal spread of the inlier reference points must be a noticeable share of the first
+    # (coincident or collinear sets leave the rotation about their line free).
+    wi = inl.astype(dtype)
+    mu = jnp.sum(wi[:, None] * Pc, 0) / jnp.maximum(jnp.sum(wi), 1.0)
+    D = (Pc - mu) * wi[:, None]
+    lam = jnp.linalg.eigvalsh(D.T @ D / jnp.maximum(jnp.sum(wi), 1.0))  # ascending
+    spread = (lam[1] > 1e-4 * lam[2]) & (lam[2] > 1e-12)
+    ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4)) & spread
     R = jnp.where(ok, r2.pose.R, jnp.eye(3, dtype=dtype))
     t = jnp.where(ok, r2.pose.t, jnp.zeros(3, dtype))
     inl = inl & ok

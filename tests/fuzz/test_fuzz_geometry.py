@@ -455,8 +455,9 @@ def test_pose_estimator_fuzz(refine, ps, values, seed, nan_valid):
     2 cm threshold: the local-optimisation refit on the consensus set is exact whether
     everything is an inlier (tiny scenes) or the float32 rounding of a 1e4 m scene (~1 mm)
     stays below τ. The reprojection fit (the default) needs a camera's world: recovery is
-    checked for it on scenes from 1 cm to 100 m (points nearer than 1 mm to the camera are not
-    used by it), the invariants everywhere."""
+    checked for it on scenes from 1 cm to 100 m whose current points lie in front of the
+    camera (it does not use points nearer than 1 mm, nor any behind), the invariants
+    everywhere."""
     cfg = dataclasses.replace(_EST_CFG, refine=refine)
     rng = np.random.default_rng(seed)
     drop = np.zeros(N_POINTS, bool)
@@ -488,7 +489,9 @@ def test_pose_estimator_fuzz(refine, ps, values, seed, nan_valid):
         np.testing.assert_array_equal(est.R, np.eye(3))
         np.testing.assert_array_equal(est.t, np.zeros(3))
         return
-    in_camera_range = refine != "reprojection" or 1e-2 <= ps.scale <= 1e2
+    in_camera_range = refine != "reprojection" or (
+        1e-2 <= ps.scale <= 1e2 and bool(np.all(ps.Q[keep, 2] > 1e-2 * ps.scale))
+    )  # the reprojection fit images the current points: they must lie in front of the camera
     if (
         keep.sum() >= _EST_CFG.min_inliers
         and spread_ratio(ps.P[keep]) >= 2 * MIN_SPREAD
