@@ -38,6 +38,15 @@ class CropMatcher(MatcherBase):
     def match_features(self, f0: Features, f1: Features):
         return self.base.match_features(f0, f1)
 
+    def prepare_stack(self, refs):
+        """The base matcher's batched-scoring stack (see ``XFeatMatcher.prepare_stack``), or
+        None when the base has none."""
+        prepare = getattr(self.base, "prepare_stack", None)
+        return prepare(refs) if prepare is not None else None
+
+    def match_counts(self, stack, f1: Features) -> np.ndarray:
+        return self.base.match_counts(stack, f1)
+
 
 def _grow(a: int, b: int, size: int, limit: int) -> tuple[int, int]:
     if b - a >= size:

@@ -7,7 +7,9 @@ Models are loaded once per (weights, device) and shared by every matcher instanc
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,25 @@ from kpservo.vision.matchers.protocol import (
 )
 
 _MODELS: dict[tuple, object] = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class DescriptorStack:
+    """Descriptors of several reference feature sets, stacked once for batched scoring.
+
+    Attributes:
+        desc: (S, 64) float32 torch tensor on the matcher's device, the sets one after another.
+        offsets: (M + 1,) int64, set j is rows ``offsets[j]:offsets[j + 1]``.
+        block: (S,) int64, the set each row belongs to.
+    """
+
+    desc: torch.Tensor
+    offsets: np.ndarray
+    block: np.ndarray
+
+    @property
+    def num_sets(self) -> int:
+        return int(self.offsets.shape[0] - 1)
 
 
 def default_device() -> str:
@@ -159,6 +180,66 @@ class XFeatMatcher(MatcherBase):
             sc = best_sim[keep].float().cpu().numpy()
             return Matches.from_indices(f0, f1, i0, i1, sc)
         return self._glue_match(f0, f1)
+
+    def prepare_stack(self, refs: Sequence[Features]) -> DescriptorStack | None:
+        """Stack the descriptors of M reference sets for ``match_counts`` (mutual NN only;
+        None for LighterGlue, whose matches no similarity count bounds)."""
+        if self.matcher != "mnn":
+            return None
+        sizes = np.array([len(f) for f in refs], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        desc = [np.asarray(f.desc, np.float32) for f in refs]
+        dim = desc[0].shape[1] if desc else 64
+        if any(d.shape[1] != dim for d in desc if len(d)):
+            raise ValueError(f"descriptor sizes differ: {[d.shape[1] for d in desc]}")
+        stacked = np.concatenate(desc) if desc else np.zeros((0, dim), np.float32)
+        block = np.repeat(np.arange(len(refs), dtype=np.int64), sizes)
+        return DescriptorStack(torch.from_numpy(stacked).to(self.device), offsets, block)
+
+    @torch.inference_mode()
+    def match_counts(self, stack: DescriptorStack, f1: Features) -> np.ndarray:
+        """(M,) int64: for every set j of ``stack``, an upper bound on
+        ``len(self.match_features(refs[j], f1))`` (mutual NN above ``min_cossim``).
+
+        One (S, N1) similarity product for all sets instead of M, and reductions where the
+        per-set matcher takes arg-maxes. A row counts when its best frame column is also the
+        column's best row within its set; rows tied for that maximum all count, so a tie can
+        only raise the count, never lower it below the matcher's.
+        """
+        counts = np.zeros(stack.num_sets, np.int64)
+        if len(f1) == 0 or stack.desc.shape[0] == 0:
+            return counts
+        if f1.desc.shape[1] != stack.desc.shape[1]:
+            raise ValueError(
+                f"frame descriptors are {f1.desc.shape[1]}-D, the stack's {stack.desc.shape[1]}-D"
+            )
+        d1 = torch.from_numpy(np.ascontiguousarray(f1.desc, np.float32)).to(self.device)
+        sim = stack.desc @ d1.T  # (S, N1), the product match_features forms per set
+        o = stack.offsets
+        if sim.device.type == "cpu":
+            # NumPy's reductions along rows are several times faster than torch's here.
+            s = sim.numpy()
+            rows = np.arange(s.shape[0])
+            best01 = s.argmax(axis=1)
+            row_max = s[rows, best01]
+            col_max = np.full((stack.num_sets, s.shape[1]), -np.inf, np.float32)
+            for j in range(stack.num_sets):
+                if o[j + 1] > o[j]:
+                    col_max[j] = s[o[j] : o[j + 1]].max(axis=0)
+            keep = (row_max >= col_max[stack.block, best01]) & (row_max >= self.min_cossim)
+            return np.bincount(stack.block[keep], minlength=stack.num_sets).astype(np.int64)
+        best_sim, best01 = sim.max(dim=1)
+        col_max = torch.full(
+            (stack.num_sets, sim.shape[1]), -torch.inf, dtype=sim.dtype, device=sim.device
+        )
+        for j in range(stack.num_sets):
+            if o[j + 1] > o[j]:
+                col_max[j] = sim[int(o[j]) : int(o[j + 1])].amax(dim=0)
+        block = torch.from_numpy(stack.block).to(sim.device)
+        keep = (best_sim >= col_max[block, best01]) & (best_sim >= self.min_cossim)
+        counts_t = torch.zeros(stack.num_sets, dtype=torch.int64, device=sim.device)
+        counts_t.index_add_(0, block, keep.to(torch.int64))
+        return counts_t.cpu().numpy()
 
     def _glue_match(self, f0: Features, f1: Features) -> Matches:
         dev = self.device
