@@ -4,16 +4,35 @@ M rotated copies of the reference image I_0, θ_j = j·360°/M about the object 
 prepared once; features are detected in each, mapped back into I_0 by the inverse rotation and
 snapped to the nearest original I_0 keypoint within ``snap_px`` (unsnapped ones are dropped),
 so every reference speaks in the identities of I_0's keypoints. Per frame, the frame's features
-are matched against each rotated reference and the one with most 2-D RANSAC inliers wins.
+are detected once and the reference with most 2-D RANSAC inliers against them wins.
 
 The per-reference score is a 2-D RANSAC (OpenCV ``findHomography`` / ``estimateAffinePartial2D``
 / ``findFundamentalMat``) between the rotated reference and the frame, so that selection needs
 no depth. The 3-D RANSAC-Kabsch on the chosen matches runs downstream, where depth is at hand.
+
+Search (``search="pruned"``, the default): a RANSAC on a wrong reference, nine outliers in ten,
+runs its full 2,000 iterations (~50 ms here), while the right one stops after a few dozen; an
+exhaustive search spent ~90 % of its time proving wrong references wrong. Inliers are a subset
+of matches, so a reference's match count bounds its inlier count. The pruned search counts the
+matches of all M references first (one batched similarity product where the matcher offers
+``match_counts``), verifies them in decreasing count order, skips every reference whose count
+cannot beat the best inlier count found so far, and caps the RANSAC of each later one at the
+iterations that find a winning consensus (``need`` inliers among ``n`` matches) with
+probability ``bound_confidence``. OpenCV's RANSAC draws its samples from a fixed-seed generator
+and stops adaptively, so a capped run that finds such a consensus follows the uncapped run
+sample for sample and returns the same inliers. One that falls short is not proof: its
+minimal samples were clean but noisy, and later samples of the full run may still reach the
+count (on the twin sequences a full run beat its capped prefix by up to 20 %, and in 5 of 646
+capped runs crossed the count the prefix had missed, by at most 4 %). A capped run that reaches
+``rerun_fraction`` of what it needed is therefore run again in full; only one that stays
+below it is taken as beaten.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import sys
 
 import cv2
 import numpy as np
@@ -22,6 +41,10 @@ from scipy.spatial import cKDTree
 from kpservo.vision.matchers.protocol import Features, MatcherBase, Matches, check_mask
 
 RANSAC_MODELS = ("homography", "similarity", "fundamental")
+# Points per minimal sample of each model's OpenCV RANSAC (FM_RANSAC uses the 7-point solver).
+SAMPLE_SIZE = {"homography": 4, "similarity": 2, "fundamental": 7}
+SEARCHES = ("pruned", "exhaustive")
+DEFAULT_MAX_ITERS = 2000  # OpenCV's findHomography default
 
 
 def rotation_about(center: tuple[float, float], angle_deg: float) -> np.ndarray:
@@ -40,6 +63,28 @@ def invert_affine(A: np.ndarray) -> np.ndarray:
     return cv2.invertAffineTransform(A)
 
 
+def ransac_iterations(
+    confidence: float, inlier_ratio: float, sample_size: int, max_iters: int
+) -> int:
+    """RANSAC iterations that draw one all-inlier minimal sample with probability
+    ``confidence`` when a fraction ``inlier_ratio`` of the points are inliers, at most
+    ``max_iters``: OpenCV's ``RANSACUpdateNumIters`` (modules/calib3d/src/ptsetreg.cpp),
+    N = log(1 − p) / log(1 − w^s), rounded."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    if sample_size < 1 or max_iters < 1:
+        raise ValueError(f"sample_size and max_iters must be >= 1, got {sample_size}, {max_iters}")
+    w = min(max(float(inlier_ratio), 0.0), 1.0)
+    num = math.log(max(1.0 - confidence, sys.float_info.min))
+    denom = 1.0 - w**sample_size
+    if denom < sys.float_info.min:
+        return 1  # every point an inlier: the first sample is the answer
+    denom = math.log(denom)
+    if denom >= 0 or -num >= max_iters * (-denom):
+        return int(max_iters)
+    return max(1, int(round(num / denom)))
+
+
 def ransac_inliers_2d(
     p0: np.ndarray,
     p1: np.ndarray,
@@ -47,13 +92,15 @@ def ransac_inliers_2d(
     model: str = "homography",
     threshold_px: float = 3.0,
     confidence: float = 0.999,
-    max_iters: int = 2000,
+    max_iters: int = DEFAULT_MAX_ITERS,
 ) -> np.ndarray:
     """2-D RANSAC inliers of p0 ↔ p1 ((N, 2) pixels) -> (N,) bool (all False when it fails or
     N is below the model's minimum: 4 homography, 2 similarity, 8 fundamental)."""
     if model not in RANSAC_MODELS:
         raise ValueError(f"unknown 2-D model {model!r}; use one of {RANSAC_MODELS}")
     n = len(p0)
+    if len(p1) != n:
+        raise ValueError(f"p0 and p1 must have the same length, got {n} and {len(p1)}")
     need = {"homography": 4, "similarity": 2, "fundamental": 8}[model]
     if n < need:
         return np.zeros(n, bool)
@@ -106,8 +153,13 @@ class RotRefResult:
             positions, ``idx1``/``kpts1`` index the frame's features.
         inliers: (M,) bool, the best reference's 2-D RANSAC inliers among ``matches``.
         best: index j of the chosen reference; ``angle_deg`` its θ_j.
-        inliers_per_ref: (num_refs,) int, inlier count of every reference.
+        inliers_per_ref: (num_refs,) int64, 2-D RANSAC inliers of every reference that was
+            verified; -1 where the pruned search ruled a reference out by its match count.
+            The pruned search's capped RANSACs may report fewer than a full run would for a
+            reference that lost; the chosen one's count is exact.
         frame_features: the frame's detections.
+        match_counts: (num_refs,) int64, the match counts that ordered and pruned the search
+            (an upper bound on each reference's matches; exact for the exhaustive search).
     """
 
     matches: Matches
@@ -116,6 +168,7 @@ class RotRefResult:
     angle_deg: float
     inliers_per_ref: np.ndarray
     frame_features: Features
+    match_counts: np.ndarray | None = None
 
     @property
     def num_inliers(self) -> int:
@@ -133,6 +186,14 @@ class RotRefMatcher:
         ransac_threshold_px: 2-D RANSAC inlier threshold, pixels.
         expand_canvas: rotate onto a canvas large enough to hold the whole rotated image
             (nothing is cut off at the corners); else keep the original size.
+        search: ``"pruned"`` (count matches of every reference, 2-D RANSAC only where the count
+            can still win; see the module docstring) or ``"exhaustive"`` (a full RANSAC on
+            every reference, the reference implementation).
+        bound_confidence: pruned search: probability that a capped RANSAC finds a winning
+            consensus that exists (the cap grows with log(1 − this)).
+        rerun_fraction: pruned search: a capped RANSAC whose consensus reached this fraction
+            of the count it needed to win is run again uncapped.
+        max_iters: RANSAC iteration limit of a full run (OpenCV's default 2,000).
     """
 
     def __init__(
@@ -143,11 +204,28 @@ class RotRefMatcher:
         ransac_model: str = "homography",
         ransac_threshold_px: float = 3.0,
         expand_canvas: bool = True,
+        search: str = "pruned",
+        bound_confidence: float = 0.99999,
+        rerun_fraction: float = 0.8,
+        max_iters: int = DEFAULT_MAX_ITERS,
     ) -> None:
         if num_refs < 1:
             raise ValueError(f"num_refs must be >= 1, got {num_refs}")
         if ransac_model not in RANSAC_MODELS:
             raise ValueError(f"unknown 2-D model {ransac_model!r}; use one of {RANSAC_MODELS}")
+        if search not in SEARCHES:
+            raise ValueError(f"unknown search {search!r}; use one of {SEARCHES}")
+        if not 0.0 < bound_confidence < 1.0:
+            raise ValueError(f"bound_confidence must lie in (0, 1), got {bound_confidence}")
+        if not 0.0 <= rerun_fraction <= 1.0:
+            raise ValueError(f"rerun_fraction must lie in [0, 1], got {rerun_fraction}")
+        if max_iters < 1:
+            raise ValueError(f"max_iters must be >= 1, got {max_iters}")
+        self.search = search
+        self.rerun_fraction = float(rerun_fraction)
+        self.bound_confidence = float(bound_confidence)
+        self.max_iters = int(max_iters)
+        self._stack = None
         self.matcher = matcher
         self.num_refs = int(num_refs)
         self.snap_px = float(snap_px)
@@ -229,6 +307,8 @@ class RotRefMatcher:
             self.references.append(
                 RotatedReference(angle, A, f.subset(keep), nn[keep].astype(np.int64))
             )
+        prepare = getattr(self.matcher, "prepare_stack", None)
+        self._stack = prepare([r.features for r in self.references]) if prepare else None
         return base
 
     def _canvas(self, center, angle, w, h):
@@ -255,26 +335,93 @@ class RotRefMatcher:
         """As ``match``, for already detected frame features."""
         if self.reference is None:
             raise RuntimeError("RotRefMatcher.match called before set_reference")
+        if not isinstance(frame, Features):
+            raise TypeError(f"frame must be Features, got {type(frame).__name__}")
+        if self.search == "exhaustive":
+            return self._match_exhaustive(frame)
+        return self._match_pruned(frame)
+
+    def score_references(self, frame: Features) -> tuple[np.ndarray, dict[int, Matches]]:
+        """Match counts of every reference against ``frame`` -> ((num_refs,) int64 upper
+        bounds on ``len(matcher.match_features(ref_j, frame))``, the matches already formed
+        by reference index). Batched through the matcher's ``match_counts`` when it offers one
+        (the dict is then empty); otherwise each reference is matched and counted exactly."""
+        if self.reference is None:
+            raise RuntimeError("RotRefMatcher.score_references called before set_reference")
+        if self._stack is not None:
+            counts = np.asarray(self.matcher.match_counts(self._stack, frame), np.int64)
+            if counts.shape != (self.num_refs,):
+                raise ValueError(f"match_counts returned {counts.shape}, want ({self.num_refs},)")
+            return counts, {}
+        matches = {j: self.matcher.match_features(r.features, frame)
+                   for j, r in enumerate(self.references)}  # fmt: skip
+        return np.array([len(matches[j]) for j in range(self.num_refs)], np.int64), matches
+
+    def _ransac(self, m: Matches, max_iters: int) -> np.ndarray:
+        return ransac_inliers_2d(
+            m.kpts0,
+            m.kpts1,
+            model=self.ransac_model,
+            threshold_px=self.ransac_threshold_px,
+            max_iters=max_iters,
+        )
+
+    def _result(self, j, m, inl, counts, match_counts, frame) -> RotRefResult:
+        if j < 0:
+            j, mm, inl = 0, Matches.empty(), np.zeros(0, bool)
+        else:
+            ids = self.references[j].ref_index[m.idx0]
+            mm = Matches(ids, m.idx1, self.reference.kpts[ids], m.kpts1, m.scores)
+        angle = self.references[j].angle_deg if self.references else 0.0
+        return RotRefResult(mm, inl, j, angle, counts, frame, match_counts)
+
+    def _match_exhaustive(self, frame: Features) -> RotRefResult:
+        # The reference: every reference matched and verified by a full RANSAC; the first
+        # (lowest j) of the largest inlier count wins.
         counts = np.zeros(self.num_refs, np.int64)
-        best = (-1, Matches.empty(), np.zeros(0, bool))
+        sizes = np.zeros(self.num_refs, np.int64)
+        best_j, best_m, best_inl = -1, None, None
         for j, ref in enumerate(self.references):
             m = self.matcher.match_features(ref.features, frame)
+            sizes[j] = len(m)
             if len(m) == 0:
                 continue
-            inl = ransac_inliers_2d(
-                m.kpts0, m.kpts1, model=self.ransac_model, threshold_px=self.ransac_threshold_px
-            )
+            inl = self._ransac(m, self.max_iters)
             counts[j] = int(inl.sum())
-            if best[0] < 0 or counts[j] > counts[best[0]]:
-                ids = ref.ref_index[m.idx0]
-                mm = Matches(ids, m.idx1, self.reference.kpts[ids], m.kpts1, m.scores)
-                best = (j, mm, inl)
-        j = max(best[0], 0)
-        return RotRefResult(
-            best[1],
-            best[2],
-            j,
-            self.references[j].angle_deg if self.references else 0.0,
-            counts,
-            frame,
-        )
+            if best_j < 0 or counts[j] > counts[best_j]:
+                best_j, best_m, best_inl = j, m, inl
+        return self._result(best_j, best_m, best_inl, counts, sizes, frame)
+
+    def _match_pruned(self, frame: Features) -> RotRefResult:
+        bounds, formed = self.score_references(frame)
+        counts = np.full(self.num_refs, -1, np.int64)
+        best_j, best_n, best_m, best_inl = -1, -1, None, None
+        sample = SAMPLE_SIZE[self.ransac_model]
+        # Decreasing count, ties by index: the likeliest winner first, so that its inlier
+        # count prunes the rest.
+        for j in np.lexsort((np.arange(self.num_refs), -bounds)):
+            j = int(j)
+            # A later reference must beat best_n; an earlier one (lower j) wins a tie.
+            need = 0 if best_j < 0 else (best_n if j < best_j else best_n + 1)
+            if bounds[j] == 0 or bounds[j] < need:
+                continue
+            m = formed.get(j)
+            if m is None:
+                m = self.matcher.match_features(self.references[j].features, frame)
+            if len(m) == 0 or len(m) < need:
+                continue
+            if best_j < 0:
+                iters = self.max_iters
+            else:
+                iters = ransac_iterations(
+                    self.bound_confidence, need / len(m), sample, self.max_iters
+                )
+            inl = self._ransac(m, iters)
+            n = int(inl.sum())
+            if iters < self.max_iters and n < need and n >= self.rerun_fraction * need:
+                inl = self._ransac(m, self.max_iters)  # a near miss: settle it in full
+                n = int(inl.sum())
+            counts[j] = n
+            if best_j < 0 or n > best_n or (n == best_n and j < best_j):
+                best_j, best_n, best_m, best_inl = j, n, m, inl
+        return self._result(best_j, best_m, best_inl, counts, bounds, frame)

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import pytest
 from vision_synth import affine, apply, texture
 
-from kpservo.vision.matchers import make_matcher
-from kpservo.vision.rotref import RotRefMatcher, ransac_inliers_2d, rotation_about
+from kpservo.vision.matchers import Features, make_matcher
+from kpservo.vision.rotref import (
+    RotRefMatcher,
+    ransac_inliers_2d,
+    ransac_iterations,
+    rotation_about,
+)
 
 
 def _disc_scene(size=256, radius=110, seed=7):
@@ -116,3 +123,186 @@ def test_ransac_2d_needs_enough_points():
     for model in ("homography", "similarity", "fundamental"):
         inl = ransac_inliers_2d(p[:1], p[:1], model=model)
         assert inl.shape == (1,) and not inl.any()
+
+
+# ---- the pruned search (count matches of every reference, verify only what can still win) ----
+
+
+def _same_choice(a, b) -> bool:
+    return (
+        a.best == b.best
+        and np.array_equal(a.inliers, b.inliers)
+        and np.array_equal(a.matches.idx0, b.matches.idx0)
+        and np.array_equal(a.matches.kpts1, b.matches.kpts1)
+    )
+
+
+def _pair(matcher, img, mask, **kw):
+    pruned = RotRefMatcher(matcher, **kw)
+    exhaustive = RotRefMatcher(matcher, search="exhaustive", **kw)
+    pruned.set_reference(img, mask)
+    exhaustive.set_reference(img, mask)
+    return pruned, exhaustive
+
+
+@pytest.mark.parametrize(
+    "model, step_deg",
+    # every 29° over a full turn (references 30° apart, so rotations fall on, beside and
+    # between them); the similarity's exhaustive RANSACs are slow, so fewer there
+    [("homography", 29.0), ("similarity", 67.0)],
+)
+def test_pruned_search_picks_the_exhaustive_reference_on_synthetic_rotations(
+    scene, xfeat, model, step_deg
+):
+    img, mask, c = scene
+    pruned, exhaustive = _pair(xfeat, img, mask, num_refs=12, ransac_model=model)
+    verified = []
+    for angle in np.arange(0.0, 360.0, step_deg):
+        cur, _ = _rotated(img, c, float(angle))
+        frame = xfeat.detect(cur, mask)
+        a, b = exhaustive.match_features(frame), pruned.match_features(frame)
+        assert _same_choice(a, b), (angle, a.inliers_per_ref, b.inliers_per_ref)
+        # the chosen reference's count is the exhaustive one's; the others are never above it
+        assert b.inliers_per_ref[b.best] == a.inliers_per_ref[a.best] == b.num_inliers
+        assert np.all(b.inliers_per_ref <= b.num_inliers)
+        # the batched counts bound (here: equal) every reference's mutual-NN matches
+        exact = [len(xfeat.match_features(r.features, frame)) for r in pruned.references]
+        np.testing.assert_array_equal(b.match_counts, exact)
+        np.testing.assert_array_equal(a.match_counts, exact)
+        verified.append(int((b.inliers_per_ref >= 0).sum()))
+    assert np.mean(verified) < 6, verified  # the point of it: most references never verified
+
+
+def test_pruned_search_without_batched_counts_matches_exhaustive(scene):
+    # SIFT has no match_counts: every reference is matched and counted exactly, only the
+    # RANSACs are pruned.
+    img, mask, c = scene
+    sift = make_matcher("sift")
+    pruned, exhaustive = _pair(sift, img, mask, num_refs=4)
+    assert pruned._stack is None
+    for angle in (0.0, 70.0, 135.0, 250.0):
+        cur, _ = _rotated(img, c, angle)
+        frame = sift.detect(cur, mask)
+        assert _same_choice(exhaustive.match_features(frame), pruned.match_features(frame))
+
+
+def test_pruned_search_on_empty_and_textureless_frames(scene, xfeat):
+    img, mask, _ = scene
+    pruned, exhaustive = _pair(xfeat, img, mask, num_refs=3)
+    empty = xfeat.detect(np.full_like(img, 60))
+    for rr in (pruned, exhaustive):
+        res = rr.match_features(empty)
+        assert res.best == 0 and len(res.matches) == 0 and res.num_inliers == 0
+        assert res.inliers.shape == (0,) and res.inliers_per_ref.shape == (3,)
+    np.testing.assert_array_equal(pruned.score_references(empty)[0], np.zeros(3, np.int64))
+
+
+def test_match_counts_bound_mutual_nn_on_random_descriptors(xfeat):
+    rng = np.random.default_rng(3)
+
+    def feats(n, dup_from=None):
+        d = rng.normal(size=(n, 64)).astype(np.float32)
+        if dup_from is not None:  # near copies: mutual pairs above the cosine threshold
+            d[: len(dup_from)] = dup_from + 0.05 * rng.normal(size=dup_from.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return Features(rng.random((n, 2)).astype(np.float32) * 100, d,
+                        np.ones(n, np.float32), (100, 100))  # fmt: skip
+
+    frame = feats(300)
+    refs = [feats(120, frame.desc[:40]), feats(0), feats(7), feats(200, frame.desc[100:190])]
+    stack = xfeat.prepare_stack(refs)
+    counts = xfeat.match_counts(stack, frame)
+    exact = [len(xfeat.match_features(r, frame)) for r in refs]
+    np.testing.assert_array_equal(counts, exact)
+    assert counts[0] >= 30 and counts[3] >= 70 and counts[1] == 0
+    # exact ties (a duplicated reference descriptor) can only raise the bound
+    tied = Features(refs[0].kpts[[0, 0]], refs[0].desc[[0, 0]], np.ones(2, np.float32), (100, 100))
+    c = xfeat.match_counts(xfeat.prepare_stack([tied]), frame)
+    assert c[0] >= len(xfeat.match_features(tied, frame))
+    assert xfeat.match_counts(stack, feats(0)).tolist() == [0, 0, 0, 0]
+
+
+def test_match_counts_refuse_mismatched_descriptors(xfeat):
+    d = np.eye(64, dtype=np.float32)[:5]
+    f64 = Features(np.zeros((5, 2), np.float32), d, np.ones(5, np.float32), (10, 10))
+    f32 = Features(np.zeros((5, 2), np.float32), d[:, :32].copy(), np.ones(5, np.float32), (10, 10))
+    with pytest.raises(ValueError, match="32-D"):
+        xfeat.match_counts(xfeat.prepare_stack([f64]), f32)
+    with pytest.raises(ValueError, match="descriptor sizes differ"):
+        xfeat.prepare_stack([f64, f32])
+
+
+def test_ransac_iterations_is_opencvs_formula():
+    # N = log(1 − p) / log(1 − w^s), rounded, at most max_iters
+    assert ransac_iterations(0.999, 0.5, 4, 2000) == round(math.log(0.001) / math.log(1 - 0.5**4))
+    assert ransac_iterations(0.999, 0.05, 4, 2000) == 2000
+    assert ransac_iterations(0.999, 0.0, 4, 2000) == 2000
+    assert ransac_iterations(0.999, 1.0, 4, 2000) == 1
+    assert ransac_iterations(0.99999, 0.7, 2, 50) <= 50
+    # more confidence, or a lower ratio, never costs fewer iterations
+    for w in (0.2, 0.4, 0.6, 0.9):
+        assert ransac_iterations(0.99999, w, 4, 10**6) >= ransac_iterations(0.999, w, 4, 10**6)
+        assert ransac_iterations(0.999, w, 4, 10**6) >= ransac_iterations(0.999, w + 0.05, 4, 10**6)
+
+
+def test_pruned_search_refuses_bad_settings_and_input(scene, xfeat):
+    img, mask, _ = scene
+    with pytest.raises(ValueError, match="unknown search"):
+        RotRefMatcher(xfeat, search="greedy")
+    with pytest.raises(ValueError, match="bound_confidence"):
+        RotRefMatcher(xfeat, bound_confidence=1.0)
+    with pytest.raises(ValueError, match="rerun_fraction"):
+        RotRefMatcher(xfeat, rerun_fraction=1.5)
+    with pytest.raises(ValueError, match="max_iters"):
+        RotRefMatcher(xfeat, max_iters=0)
+    rr = RotRefMatcher(xfeat, num_refs=3)
+    with pytest.raises(RuntimeError, match="before set_reference"):
+        rr.score_references(xfeat.detect(img))
+    rr.set_reference(img, mask)
+    with pytest.raises(TypeError, match="Features"):
+        rr.match_features(img)
+    with pytest.raises(ValueError, match="confidence"):
+        ransac_iterations(1.0, 0.5, 4, 100)
+    with pytest.raises(ValueError, match=">= 1"):
+        ransac_iterations(0.99, 0.5, 0, 100)
+    with pytest.raises(ValueError, match="same length"):
+        ransac_inliers_2d(np.zeros((5, 2)), np.zeros((4, 2)))
+
+
+@pytest.fixture(scope="module")
+def twin_turn():
+    """A turn in place of the RVR+ twin (every 3rd frame of the paper's T = 36 sequence,
+    ~31° apart) and its dilated motion masks, as the Table II analysis sees them."""
+    pytest.importorskip("mujoco")
+    from kpservo.pipeline.identification import record_excitation
+    from kpservo.pipeline.rvr import ExcitationConfig
+    from kpservo.pipeline.rvr.analysis import _dilated_masks
+    from kpservo.sim.rvr import RVRTwin, RVRTwinConfig
+
+    cfg = RVRTwinConfig(seed=1)
+    with RVRTwin(cfg) as twin:
+        twin.reset(pose_2d=np.array([0.03, -0.02, 0.7]))
+        frames = record_excitation(twin, twin, ExcitationConfig("rotation").commands(), cfg.dt_s)
+    images = np.asarray([f.rgb for f in frames])
+    masks = _dilated_masks(images, 8)
+    return images[::3], masks[::3]
+
+
+def test_pruned_search_picks_the_exhaustive_reference_on_twin_frames(twin_turn):
+    from kpservo.pipeline.rvr.tracking import Reidentifier
+
+    images, masks = twin_turn
+    reid = Reidentifier("xfeat+rotref", images[0], masks[0], matcher_kwargs={"top_k": 1024})
+    rr = reid.rotref
+    assert rr.search == "pruned" and rr._stack is not None  # the analysis's default path
+    best = []
+    for img, mask in zip(images[1:], masks[1:], strict=True):
+        frame = rr.matcher.detect(img, mask)
+        b = rr.match_features(frame)
+        rr.search = "exhaustive"
+        a = rr.match_features(frame)
+        rr.search = "pruned"
+        assert _same_choice(a, b), (a.inliers_per_ref, b.inliers_per_ref)
+        assert b.num_inliers >= 20
+        best.append(b.best)
+    assert len(set(best)) >= 6  # the turn visits most references
