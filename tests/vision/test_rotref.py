@@ -198,6 +198,7 @@ def test_pruned_search_on_empty_and_textureless_frames(scene, xfeat):
 
 
 def test_match_counts_bound_mutual_nn_on_random_descriptors(xfeat):
+    torch = pytest.importorskip("torch")
     rng = np.random.default_rng(3)
 
     def feats(n, dup_from=None):
@@ -220,6 +221,14 @@ def test_match_counts_bound_mutual_nn_on_random_descriptors(xfeat):
     c = xfeat.match_counts(xfeat.prepare_stack([tied]), frame)
     assert c[0] >= len(xfeat.match_features(tied, frame))
     assert xfeat.match_counts(stack, feats(0)).tolist() == [0, 0, 0, 0]
+    # the device branch (torch reductions, as on CUDA) gives the host branch's counts
+    from kpservo.vision.matchers.xfeat import mnn_counts_numpy, mnn_counts_torch
+
+    sim = stack.desc @ torch.from_numpy(frame.desc).T
+    np.testing.assert_array_equal(
+        mnn_counts_torch(sim, stack, xfeat.min_cossim),
+        mnn_counts_numpy(sim.numpy(), stack, xfeat.min_cossim),
+    )
 
 
 def test_match_counts_refuse_mismatched_descriptors(xfeat):

@@ -202,9 +202,11 @@ class XFeatMatcher(MatcherBase):
         ``len(self.match_features(refs[j], f1))`` (mutual NN above ``min_cossim``).
 
         One (S, N1) similarity product for all sets instead of M, and reductions where the
-        per-set matcher takes arg-maxes. A row counts when its best frame column is also the
-        column's best row within its set; rows tied for that maximum all count, so a tie can
-        only raise the count, never lower it below the matcher's.
+        per-set matcher takes arg-maxes. A row counts when its best frame column (the first
+        maximum, as ``match_features`` takes it) is also that column's best row within its
+        set; rows tied for the column's maximum all count, so a tie can only raise the count.
+        The bound holds where the stacked product equals the per-set one bit for bit (it did on
+        every twin frame here); a last-bit difference could only move a near-tie.
         """
         counts = np.zeros(stack.num_sets, np.int64)
         if len(f1) == 0 or stack.desc.shape[0] == 0:
@@ -215,31 +217,10 @@ class XFeatMatcher(MatcherBase):
             )
         d1 = torch.from_numpy(np.ascontiguousarray(f1.desc, np.float32)).to(self.device)
         sim = stack.desc @ d1.T  # (S, N1), the product match_features forms per set
-        o = stack.offsets
         if sim.device.type == "cpu":
-            # NumPy's reductions along rows are several times faster than torch's here.
-            s = sim.numpy()
-            rows = np.arange(s.shape[0])
-            best01 = s.argmax(axis=1)
-            row_max = s[rows, best01]
-            col_max = np.full((stack.num_sets, s.shape[1]), -np.inf, np.float32)
-            for j in range(stack.num_sets):
-                if o[j + 1] > o[j]:
-                    col_max[j] = s[o[j] : o[j + 1]].max(axis=0)
-            keep = (row_max >= col_max[stack.block, best01]) & (row_max >= self.min_cossim)
-            return np.bincount(stack.block[keep], minlength=stack.num_sets).astype(np.int64)
-        best_sim, best01 = sim.max(dim=1)
-        col_max = torch.full(
-            (stack.num_sets, sim.shape[1]), -torch.inf, dtype=sim.dtype, device=sim.device
-        )
-        for j in range(stack.num_sets):
-            if o[j + 1] > o[j]:
-                col_max[j] = sim[int(o[j]) : int(o[j + 1])].amax(dim=0)
-        block = torch.from_numpy(stack.block).to(sim.device)
-        keep = (best_sim >= col_max[block, best01]) & (best_sim >= self.min_cossim)
-        counts_t = torch.zeros(stack.num_sets, dtype=torch.int64, device=sim.device)
-        counts_t.index_add_(0, block, keep.to(torch.int64))
-        return counts_t.cpu().numpy()
+            # NumPy's reductions along rows are several times faster than torch's on the CPU.
+            return mnn_counts_numpy(sim.numpy(), stack, self.min_cossim)
+        return mnn_counts_torch(sim, stack, self.min_cossim)
 
     def _glue_match(self, f0: Features, f1: Features) -> Matches:
         dev = self.device
@@ -261,3 +242,33 @@ class XFeatMatcher(MatcherBase):
         if pairs.shape[0] == 0:
             return Matches.empty()
         return Matches.from_indices(f0, f1, pairs[:, 0], pairs[:, 1], scores)
+
+
+def mnn_counts_numpy(sim: np.ndarray, stack: DescriptorStack, min_cossim: float) -> np.ndarray:
+    """``XFeatMatcher.match_counts`` on a host similarity matrix sim: (S, N1) -> (M,) int64."""
+    o = stack.offsets
+    best01 = sim.argmax(axis=1)
+    row_max = sim[np.arange(sim.shape[0]), best01]
+    col_max = np.full((stack.num_sets, sim.shape[1]), -np.inf, np.float32)
+    for j in range(stack.num_sets):
+        if o[j + 1] > o[j]:
+            col_max[j] = sim[o[j] : o[j + 1]].max(axis=0)
+    keep = (row_max >= col_max[stack.block, best01]) & (row_max >= min_cossim)
+    return np.bincount(stack.block[keep], minlength=stack.num_sets).astype(np.int64)
+
+
+def mnn_counts_torch(sim: torch.Tensor, stack: DescriptorStack, min_cossim: float) -> np.ndarray:
+    """The same on a device tensor sim: (S, N1); only the M counts leave the device."""
+    o = stack.offsets
+    best01 = sim.argmax(dim=1)
+    row_max = sim.gather(1, best01[:, None])[:, 0]
+    col_max = torch.full((stack.num_sets, sim.shape[1]), -torch.inf, dtype=sim.dtype,
+                         device=sim.device)  # fmt: skip
+    for j in range(stack.num_sets):
+        if o[j + 1] > o[j]:
+            col_max[j] = sim[int(o[j]) : int(o[j + 1])].amax(dim=0)
+    block = torch.from_numpy(stack.block).to(sim.device)
+    keep = (row_max >= col_max[block, best01]) & (row_max >= min_cossim)
+    counts = torch.zeros(stack.num_sets, dtype=torch.int64, device=sim.device)
+    counts.index_add_(0, block, keep.to(torch.int64))
+    return counts.cpu().numpy()
