@@ -13,9 +13,9 @@ no depth. The 3-D RANSAC-Kabsch on the chosen matches runs downstream, where dep
 Search (``search="pruned"``, the default): a RANSAC on a wrong reference, nine outliers in ten,
 runs its full 2,000 iterations (~50 ms here), while the right one stops after a few dozen; an
 exhaustive search spent ~90 % of its time proving wrong references wrong. Inliers are a subset
-of matches, so a reference's match count bounds its inlier count. The pruned search counts the
-matches of all M references first (one batched similarity product where the matcher offers
-``match_counts``), verifies them in decreasing count order, skips every reference whose count
+of matches, so a reference's match count bounds its inlier count. The pruned search matches all
+M references first (one batched similarity product where the matcher offers ``match_stack``),
+verifies them in decreasing count order, skips every reference whose count
 cannot beat the best inlier count found so far, and caps the RANSAC of each later one at the
 iterations that find a winning consensus (``need`` inliers among ``n`` matches) with
 probability ``bound_confidence``. OpenCV's RANSAC draws its samples from a fixed-seed generator
@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -341,21 +342,30 @@ class RotRefMatcher:
             return self._match_exhaustive(frame)
         return self._match_pruned(frame)
 
-    def score_references(self, frame: Features) -> tuple[np.ndarray, dict[int, Matches]]:
-        """Match counts of every reference against ``frame`` -> ((num_refs,) int64 upper
-        bounds on ``len(matcher.match_features(ref_j, frame))``, the matches already formed
-        by reference index). Batched through the matcher's ``match_counts`` when it offers one
-        (the dict is then empty); otherwise each reference is matched and counted exactly."""
+    def score_references(self, frame: Features) -> tuple[np.ndarray, Callable[[int], Matches]]:
+        """Match counts of every reference against ``frame`` -> ((num_refs,) int64 counts,
+        each ``len(matcher.match_features(ref_j, frame))`` or an upper bound on it; a function
+        j -> those matches). Batched through the matcher's ``match_stack`` when it offers one
+        (one similarity product for all references; see ``XFeatMatcher.match_stack``);
+        otherwise each reference is matched and counted exactly."""
         if self.reference is None:
             raise RuntimeError("RotRefMatcher.score_references called before set_reference")
+        refs = self.references
         if self._stack is not None:
-            counts = np.asarray(self.matcher.match_counts(self._stack, frame), np.int64)
+            sm = self.matcher.match_stack(self._stack, frame)
+            counts = np.asarray(sm.counts, np.int64)
             if counts.shape != (self.num_refs,):
-                raise ValueError(f"match_counts returned {counts.shape}, want ({self.num_refs},)")
-            return counts, {}
-        matches = {j: self.matcher.match_features(r.features, frame)
-                   for j, r in enumerate(self.references)}  # fmt: skip
-        return np.array([len(matches[j]) for j in range(self.num_refs)], np.int64), matches
+                raise ValueError(f"match_stack returned {counts.shape} counts, want "
+                                 f"({self.num_refs},)")  # fmt: skip
+
+            def matches_of(j: int) -> Matches:
+                m = sm.matches(j, refs[j].features, frame)
+                # a tied reference: its pairs may hold extras; the matcher decides
+                return m if m is not None else self.matcher.match_features(refs[j].features, frame)
+
+            return counts, matches_of
+        formed = [self.matcher.match_features(r.features, frame) for r in refs]
+        return np.array([len(m) for m in formed], np.int64), formed.__getitem__
 
     def _ransac(self, m: Matches, max_iters: int) -> np.ndarray:
         return ransac_inliers_2d(
@@ -393,7 +403,7 @@ class RotRefMatcher:
         return self._result(best_j, best_m, best_inl, counts, sizes, frame)
 
     def _match_pruned(self, frame: Features) -> RotRefResult:
-        bounds, formed = self.score_references(frame)
+        bounds, matches_of = self.score_references(frame)
         counts = np.full(self.num_refs, -1, np.int64)
         best_j, best_n, best_m, best_inl = -1, -1, None, None
         sample = SAMPLE_SIZE[self.ransac_model]
@@ -405,9 +415,7 @@ class RotRefMatcher:
             need = 0 if best_j < 0 else (best_n if j < best_j else best_n + 1)
             if bounds[j] == 0 or bounds[j] < need:
                 continue
-            m = formed.get(j)
-            if m is None:
-                m = self.matcher.match_features(self.references[j].features, frame)
+            m = matches_of(j)
             if len(m) == 0 or len(m) < need:
                 continue
             if best_j < 0:

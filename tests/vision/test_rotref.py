@@ -165,7 +165,7 @@ def test_pruned_search_picks_the_exhaustive_reference_on_synthetic_rotations(
         # the chosen reference's count is the exhaustive one's; the others are never above it
         assert b.inliers_per_ref[b.best] == a.inliers_per_ref[a.best] == b.num_inliers
         assert np.all(b.inliers_per_ref <= b.num_inliers)
-        # the batched counts bound (here: equal) every reference's mutual-NN matches
+        # the batched counts are every reference's mutual-NN match counts (here: no ties)
         exact = [len(xfeat.match_features(r.features, frame)) for r in pruned.references]
         np.testing.assert_array_equal(b.match_counts, exact)
         np.testing.assert_array_equal(a.match_counts, exact)
@@ -212,23 +212,30 @@ def test_match_counts_bound_mutual_nn_on_random_descriptors(xfeat):
     frame = feats(300)
     refs = [feats(120, frame.desc[:40]), feats(0), feats(7), feats(200, frame.desc[100:190])]
     stack = xfeat.prepare_stack(refs)
-    counts = xfeat.match_counts(stack, frame)
-    exact = [len(xfeat.match_features(r, frame)) for r in refs]
-    np.testing.assert_array_equal(counts, exact)
-    assert counts[0] >= 30 and counts[3] >= 70 and counts[1] == 0
-    # exact ties (a duplicated reference descriptor) can only raise the bound
+    sm = xfeat.match_stack(stack, frame)
+    exact = [xfeat.match_features(r, frame) for r in refs]
+    np.testing.assert_array_equal(sm.counts, [len(m) for m in exact])
+    np.testing.assert_array_equal(xfeat.match_counts(stack, frame), sm.counts)
+    assert sm.counts[0] >= 30 and sm.counts[3] >= 70 and sm.counts[1] == 0 and not sm.tied.any()
+    for j, (r, m) in enumerate(zip(refs, exact, strict=True)):  # the very matches, not only counts
+        got = sm.matches(j, r, frame)
+        for name in ("idx0", "idx1", "kpts0", "kpts1", "scores"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(m, name), err_msg=name)
+    # exact ties (a duplicated reference descriptor): the count can only rise, and the tied
+    # set's pairs are refused (the matcher decides them)
     tied = Features(refs[0].kpts[[0, 0]], refs[0].desc[[0, 0]], np.ones(2, np.float32), (100, 100))
-    c = xfeat.match_counts(xfeat.prepare_stack([tied]), frame)
-    assert c[0] >= len(xfeat.match_features(tied, frame))
+    st = xfeat.match_stack(xfeat.prepare_stack([tied]), frame)
+    assert st.tied[0] and st.counts[0] >= len(xfeat.match_features(tied, frame))
+    assert st.matches(0, tied, frame) is None
     assert xfeat.match_counts(stack, feats(0)).tolist() == [0, 0, 0, 0]
-    # the device branch (torch reductions, as on CUDA) gives the host branch's counts
-    from kpservo.vision.matchers.xfeat import mnn_counts_numpy, mnn_counts_torch
+    # the device branch (torch reductions, as on CUDA) gives the host branch's candidates
+    from kpservo.vision.matchers.xfeat import mnn_candidates_numpy, mnn_candidates_torch
 
     sim = stack.desc @ torch.from_numpy(frame.desc).T
-    np.testing.assert_array_equal(
-        mnn_counts_torch(sim, stack, xfeat.min_cossim),
-        mnn_counts_numpy(sim.numpy(), stack, xfeat.min_cossim),
-    )
+    host = mnn_candidates_numpy(sim.numpy(), stack, xfeat.min_cossim)
+    dev = mnn_candidates_torch(sim, stack, xfeat.min_cossim)
+    for a, b in zip(host, dev, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_match_counts_refuse_mismatched_descriptors(xfeat):

@@ -44,6 +44,9 @@ class CropMatcher(MatcherBase):
         prepare = getattr(self.base, "prepare_stack", None)
         return prepare(refs) if prepare is not None else None
 
+    def match_stack(self, stack, f1: Features):
+        return self.base.match_stack(stack, f1)
+
     def match_counts(self, stack, f1: Features) -> np.ndarray:
         return self.base.match_counts(stack, f1)
 

@@ -46,6 +46,38 @@ class DescriptorStack:
         return int(self.offsets.shape[0] - 1)
 
 
+@dataclasses.dataclass(frozen=True)
+class StackMatches:
+    """Mutual-NN matches of every set of a ``DescriptorStack`` against one frame.
+
+    Attributes:
+        counts: (M,) int64, matches of each set: ``len(match_features(refs[j], frame))``, or an
+            upper bound on it for a set in ``tied``.
+        block, idx0, idx1: (P,) int64, the pairs: set, row within the set, frame feature;
+            sorted by set, then row.
+        scores: (P,) float32 cosine similarity of each pair.
+        tied: (M,) bool, sets in which some frame feature has two equally similar rows; their
+            pairs may include some that ``match_features`` would not return (it takes the first
+            row), so ``matches`` refuses them.
+    """
+
+    counts: np.ndarray
+    block: np.ndarray
+    idx0: np.ndarray
+    idx1: np.ndarray
+    scores: np.ndarray
+    tied: np.ndarray
+
+    def matches(self, j: int, f0: Features, f1: Features) -> Matches | None:
+        """The matches of set j (features ``f0``) with the frame ``f1``, as ``match_features``
+        returns them; None where set j is tied."""
+        if self.tied[j]:
+            return None
+        lo, hi = np.searchsorted(self.block, [j, j + 1])
+        return Matches.from_indices(f0, f1, self.idx0[lo:hi], self.idx1[lo:hi],
+                                    self.scores[lo:hi])  # fmt: skip
+
+
 def default_device() -> str:
     """``"cuda"`` when torch sees a CUDA device, else ``"cpu"``."""
     return "cuda" if torch.cuda.is_available() else "cpu"
@@ -197,20 +229,23 @@ class XFeatMatcher(MatcherBase):
         return DescriptorStack(torch.from_numpy(stacked).to(self.device), offsets, block)
 
     @torch.inference_mode()
-    def match_counts(self, stack: DescriptorStack, f1: Features) -> np.ndarray:
-        """(M,) int64: for every set j of ``stack``, an upper bound on
-        ``len(self.match_features(refs[j], f1))`` (mutual NN above ``min_cossim``).
+    def match_stack(self, stack: DescriptorStack, f1: Features) -> StackMatches:
+        """Mutual-NN matches (above ``min_cossim``) of every set of ``stack`` against ``f1``.
 
-        One (S, N1) similarity product for all sets instead of M, and reductions where the
-        per-set matcher takes arg-maxes. A row counts when its best frame column (the first
-        maximum, as ``match_features`` takes it) is also that column's best row within its
-        set; rows tied for the column's maximum all count, so a tie can only raise the count.
-        The bound holds where the stacked product equals the per-set one bit for bit (it did on
-        every twin frame here); a last-bit difference could only move a near-tie.
+        One (S, N1) similarity product for all M sets instead of M products, and row-wise
+        reductions instead of the per-set matcher's arg-maxes along both axes. A row is kept
+        when its best frame column (the first maximum, as ``match_features`` takes it) holds
+        that column's maximum within the row's set; per set and column the first such row is
+        the match. That is ``match_features``'s answer wherever the stacked product equals the
+        per-set one bit for bit (it did on every twin frame here) and no column has two rows at
+        its maximum within a set (``tied``: then a later kept row can stand where
+        ``match_features`` finds none, so the count is an upper bound).
         """
-        counts = np.zeros(stack.num_sets, np.int64)
+        m = stack.num_sets
+        empty = np.zeros(0, np.int64)
         if len(f1) == 0 or stack.desc.shape[0] == 0:
-            return counts
+            z = np.zeros(m, np.int64)
+            return StackMatches(z, empty, empty, empty, np.zeros(0, np.float32), z.astype(bool))
         if f1.desc.shape[1] != stack.desc.shape[1]:
             raise ValueError(
                 f"frame descriptors are {f1.desc.shape[1]}-D, the stack's {stack.desc.shape[1]}-D"
@@ -219,8 +254,21 @@ class XFeatMatcher(MatcherBase):
         sim = stack.desc @ d1.T  # (S, N1), the product match_features forms per set
         if sim.device.type == "cpu":
             # NumPy's reductions along rows are several times faster than torch's on the CPU.
-            return mnn_counts_numpy(sim.numpy(), stack, self.min_cossim)
-        return mnn_counts_torch(sim, stack, self.min_cossim)
+            rows, cols, score, tied = mnn_candidates_numpy(sim.numpy(), stack, self.min_cossim)
+        else:
+            rows, cols, score, tied = mnn_candidates_torch(sim, stack, self.min_cossim)
+        block = stack.block[rows]
+        # first kept row per (set, column); rows come in increasing order
+        _, first = np.unique(block * sim.shape[1] + cols, return_index=True)
+        first = np.sort(first)
+        rows, cols, score, block = rows[first], cols[first], score[first], block[first]
+        counts = np.bincount(block, minlength=m).astype(np.int64)
+        return StackMatches(counts, block, rows - stack.offsets[block], cols.astype(np.int64),
+                            score.astype(np.float32), tied)  # fmt: skip
+
+    def match_counts(self, stack: DescriptorStack, f1: Features) -> np.ndarray:
+        """(M,) int64: ``match_stack(stack, f1).counts``."""
+        return self.match_stack(stack, f1).counts
 
     def _glue_match(self, f0: Features, f1: Features) -> Matches:
         dev = self.device
@@ -244,31 +292,39 @@ class XFeatMatcher(MatcherBase):
         return Matches.from_indices(f0, f1, pairs[:, 0], pairs[:, 1], scores)
 
 
-def mnn_counts_numpy(sim: np.ndarray, stack: DescriptorStack, min_cossim: float) -> np.ndarray:
-    """``XFeatMatcher.match_counts`` on a host similarity matrix sim: (S, N1) -> (M,) int64."""
+def mnn_candidates_numpy(sim: np.ndarray, stack: DescriptorStack, min_cossim: float):
+    """``XFeatMatcher.match_stack``'s reductions on a host similarity matrix sim: (S, N1) ->
+    (rows (K,) int64 increasing, their best columns (K,), similarities (K,), tied (M,) bool)."""
     o = stack.offsets
     best01 = sim.argmax(axis=1)
     row_max = sim[np.arange(sim.shape[0]), best01]
     col_max = np.full((stack.num_sets, sim.shape[1]), -np.inf, np.float32)
+    tied = np.zeros(stack.num_sets, bool)
     for j in range(stack.num_sets):
         if o[j + 1] > o[j]:
-            col_max[j] = sim[o[j] : o[j + 1]].max(axis=0)
+            blk = sim[o[j] : o[j + 1]]
+            col_max[j] = blk.max(axis=0)
+            tied[j] = bool(((blk == col_max[j]).sum(axis=0) > 1).any())
     keep = (row_max >= col_max[stack.block, best01]) & (row_max >= min_cossim)
-    return np.bincount(stack.block[keep], minlength=stack.num_sets).astype(np.int64)
+    rows = np.flatnonzero(keep)
+    return rows, best01[rows], row_max[rows], tied
 
 
-def mnn_counts_torch(sim: torch.Tensor, stack: DescriptorStack, min_cossim: float) -> np.ndarray:
-    """The same on a device tensor sim: (S, N1); only the M counts leave the device."""
+def mnn_candidates_torch(sim: torch.Tensor, stack: DescriptorStack, min_cossim: float):
+    """The same on a device tensor sim: (S, N1); only the kept rows leave the device."""
     o = stack.offsets
     best01 = sim.argmax(dim=1)
     row_max = sim.gather(1, best01[:, None])[:, 0]
     col_max = torch.full((stack.num_sets, sim.shape[1]), -torch.inf, dtype=sim.dtype,
                          device=sim.device)  # fmt: skip
+    tied = torch.zeros(stack.num_sets, dtype=torch.bool, device=sim.device)
     for j in range(stack.num_sets):
         if o[j + 1] > o[j]:
-            col_max[j] = sim[int(o[j]) : int(o[j + 1])].amax(dim=0)
+            blk = sim[int(o[j]) : int(o[j + 1])]
+            col_max[j] = blk.amax(dim=0)
+            tied[j] = ((blk == col_max[j]).sum(dim=0) > 1).any()
     block = torch.from_numpy(stack.block).to(sim.device)
     keep = (row_max >= col_max[block, best01]) & (row_max >= min_cossim)
-    counts = torch.zeros(stack.num_sets, dtype=torch.int64, device=sim.device)
-    counts.index_add_(0, block, keep.to(torch.int64))
-    return counts.cpu().numpy()
+    rows = torch.nonzero(keep)[:, 0]
+    return (rows.cpu().numpy().astype(np.int64), best01[rows].cpu().numpy().astype(np.int64),
+            row_max[rows].float().cpu().numpy(), tied.cpu().numpy())  # fmt: skip
