@@ -1,7 +1,7 @@
 """Per-frame latency of the vision front end at 640×400.
 
     python scripts/bench_vision.py [--repeats 10] [--threads 2] [--out results/bench_vision.json]
-        [--frames FILE.npz] [--save-frames FILE.npz] [--devices cpu,cuda]
+        [--frames FILE.npz] [--save-frames FILE.npz] [--devices cpu,cuda] [--clock wall|cpu]
 
 Rows: LK (300 points; plain, with the affine template refinement, and anchored to the first
 frame), SIFT, ORB, XFeat (mutual NN), XFeat + LighterGlue, XFeat + RotRef(12). Each row is one
@@ -33,6 +33,11 @@ import cv2
 import numpy as np
 
 W, H = 640, 400
+# --clock cpu: process CPU seconds (every thread) instead of wall seconds. On a machine that
+# other jobs load, wall time measures the queue; with one torch thread the CPU time of a row is
+# close to its wall time on a quiet machine (a quiet 2-thread run is faster still).
+CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter
 
 
 def frames_640x400(n: int = 3):
@@ -83,12 +88,12 @@ def timeit_pair(fa, fb, repeats: int, warmup: int = 2, sync=None) -> tuple[float
     ta, tb = [], []
     for k in range(warmup + repeats):
         for fn, ts in ((fa, ta), (fb, tb)):
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
             if sync:
                 sync()
             if k >= warmup:
-                ts.append(time.perf_counter() - t0)
+                ts.append(clock() - t0)
     return statistics.median(ta), statistics.median(tb)
 
 
@@ -99,11 +104,11 @@ def timeit(fn, repeats: int, warmup: int = 2, sync=None) -> float:
             sync()
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
         if sync:
             sync()
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return statistics.median(ts)
 
 
@@ -115,7 +120,11 @@ def main() -> None:
     ap.add_argument("--frames", type=Path, default=None, help="frames .npz (see --save-frames)")
     ap.add_argument("--save-frames", type=Path, default=None, help="write the frames used here")
     ap.add_argument("--devices", default=None, help="torch devices, e.g. cpu,cuda")
+    ap.add_argument("--clock", choices=sorted(CLOCK), default="wall",
+                    help="wall seconds (default) or process CPU seconds (see CLOCK)")  # fmt: skip
     args = ap.parse_args()
+    global clock
+    clock = CLOCK[args.clock]
     if args.repeats < 1:
         ap.error(f"--repeats must be >= 1, got {args.repeats}")
 
@@ -132,6 +141,8 @@ def main() -> None:
         devices = [d.strip() for d in args.devices.split(",") if d.strip()]
         if "cuda" in devices and not torch.cuda.is_available():
             ap.error("--devices names cuda, but torch sees no CUDA device")
+    if args.clock == "cpu" and "cuda" in devices:
+        ap.error("--clock cpu does not see GPU time; time CUDA rows with the wall clock")
     load_before = os.getloadavg()
     source, frames = load_frames(args.frames) if args.frames else frames_640x400()
     if args.save_frames:
@@ -229,6 +240,7 @@ def main() -> None:
         "benchmark": "vision per-frame latency, 640x400",
         "frames": source,
         "repeats": args.repeats,
+        "clock": args.clock,
         "machine": {
             "processor": platform.processor(),
             "platform": platform.platform(),
