@@ -116,31 +116,63 @@ def quaternion_to_matrix(q: jnp.ndarray) -> jnp.ndarray:
     return R / n
 
 
-def _matmul4(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
-    # Elementwise products and a sum, not dot_general: no TF32 on GPU, and XLA fuses it.
-    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+def _sym4_square(m: dict) -> dict:
+    # M·M of a symmetric 4×4 held as its 10 upper entries {(i, j): array}, i ≤ j, written out
+    # as scalar multiply-adds: no dot_general (no TF32 on GPU) and no reduction over a size-4
+    # axis, so under vmap the whole solve is one elementwise fusion.
+    g = lambda i, j: m[(i, j) if i <= j else (j, i)]
+    return {
+        (i, j): g(i, 0) * g(0, j) + g(i, 1) * g(1, j) + g(i, 2) * g(2, j) + g(i, 3) * g(3, j)
+        for i in range(4)
+        for j in range(i, 4)
+    }
 
 
 def _rotation_horn_power(S: jnp.ndarray) -> jnp.ndarray:
-    N = horn_matrix(S)
-    c = _SHIFT_FACTOR * jnp.sqrt(jnp.sum(N * N))
+    # Horn's N (horn_matrix) entry by entry; the same shifted power iteration as before.
+    xx, xy, xz = S[0, 0], S[0, 1], S[0, 2]
+    yx, yy, yz = S[1, 0], S[1, 1], S[1, 2]
+    zx, zy, zz = S[2, 0], S[2, 1], S[2, 2]
+    N = {
+        (0, 0): xx + yy + zz, (0, 1): yz - zy, (0, 2): zx - xz, (0, 3): xy - yx,
+        (1, 1): xx - yy - zz, (1, 2): xy + yx, (1, 3): zx + xz,
+        (2, 2): -xx + yy - zz, (2, 3): yz + zy,
+        (3, 3): -xx - yy + zz,
+    }  # fmt: skip
+    diag = [(i, i) for i in range(4)]
+    off = [k for k in N if k[0] != k[1]]
+    fro_sq = sum(N[k] * N[k] for k in diag) + 2.0 * sum(N[k] * N[k] for k in off)
+    c = _SHIFT_FACTOR * jnp.sqrt(fro_sq)
     # The tiny extra shift keeps an all-zero S (no weight) finite: M = εI → identity rotation.
-    tiny = jnp.asarray(jnp.finfo(N.dtype).tiny, N.dtype) * 1e6
-    M = N + (c + tiny) * jnp.eye(4, dtype=N.dtype)
-    M = M / jnp.trace(M)
-
-    def square(_, M):
-        M2 = _matmul4(M, M)
-        return M2 / jnp.maximum(jnp.trace(M2), tiny)
-
-    M = jax.lax.fori_loop(0, _POWER_SQUARINGS, square, M, unroll=True)
-    # M ≈ v vᵀ: its largest-diagonal column is ∝ v and has the best relative accuracy.
-    j = jnp.argmax(jnp.diagonal(M))
-    v = M[:, j]
+    tiny = jnp.asarray(jnp.finfo(xx.dtype).tiny, xx.dtype) * 1e6
+    M = {k: (v + c + tiny if k[0] == k[1] else v) for k, v in N.items()}
+    tr = sum(M[k] for k in diag)
+    M = {k: v / tr for k, v in M.items()}
+    for _ in range(_POWER_SQUARINGS):
+        M2 = _sym4_square(M)
+        tr = jnp.maximum(sum(M2[k] for k in diag), tiny)
+        M = {k: v / tr for k, v in M2.items()}
+    # M ≈ v vᵀ: its largest-diagonal column is ∝ v and has the best relative accuracy
+    # (first maximum on ties, as argmax).
+    g = lambda i, j: M[(i, j) if i <= j else (j, i)]
+    d = [M[k] for k in diag]
+    j1 = d[1] > d[0]
+    m01 = jnp.maximum(d[0], d[1])
+    j2 = d[2] > m01
+    m012 = jnp.maximum(m01, d[2])
+    j3 = d[3] > m012
+    v = []
+    for i in range(4):
+        col = jnp.where(j1, g(i, 1), g(i, 0))
+        col = jnp.where(j2, g(i, 2), col)
+        v.append(jnp.where(j3, g(i, 3), col))
     # One plain power step with the unnormalised shifted N polishes the rounding of the squares.
-    v = jnp.sum((N + c * jnp.eye(4, dtype=N.dtype)) * v[None, :], axis=1)
-    v = jnp.where(jnp.sum(v * v) > 0, v, jnp.array([1.0, 0.0, 0.0, 0.0], dtype=N.dtype))
-    return quaternion_to_matrix(v)
+    Nc = lambda i, j: N[(i, j) if i <= j else (j, i)] + (c if i == j else 0.0)
+    v = [Nc(i, 0) * v[0] + Nc(i, 1) * v[1] + Nc(i, 2) * v[2] + Nc(i, 3) * v[3] for i in range(4)]
+    good = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]) > 0
+    one, zero = jnp.ones_like(v[0]), jnp.zeros_like(v[0])
+    v = [jnp.where(good, vi, e) for vi, e in zip(v, (one, zero, zero, zero), strict=True)]
+    return quaternion_to_matrix(jnp.stack(v))
 
 
 def _rotation_horn_eigh(S: jnp.ndarray) -> jnp.ndarray:
@@ -289,3 +321,88 @@ def kabsch_umeyama(
         & scale_ok
     )
     return KabschResult(pose=Pose(R, t), scale=s, ok=ok, rms=rms)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fits from weighted moments (the RANSAC refits: one reduction over the points, no gather)
+# ---------------------------------------------------------------------------------------------
+
+# Per-point moment layout of ``point_moments``: [1, p (3), q (3), p_a q_b (9, at 3a + b),
+# p_a p_b (6: xx xy xz yy yz zz), q_a q_b (6)].
+MOMENT_SIZE = 28
+_SYM = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def point_moments(P: jnp.ndarray, Q: jnp.ndarray) -> jnp.ndarray:
+    """Per-point moments whose weighted sum ``kabsch_from_moments`` fits from.
+
+    P, Q: (N, 3) metres (centre them first, e.g. on the centroid of the valid points, so the
+    moments lose little to float32 cancellation) -> (N, MOMENT_SIZE). A weighted fit is then
+    ``kabsch_from_moments(jnp.sum(w[:, None] * point_moments(P, Q), axis=0))``: one pass over
+    the points (one reduction fusion under vmap), whatever subset ``w`` selects.
+    """
+    assert P.ndim == 2 and P.shape[1] == 3 and Q.shape == P.shape, (P.shape, Q.shape)
+    p = [P[:, a] for a in range(3)]
+    q = [Q[:, a] for a in range(3)]
+    cols = [jnp.ones_like(p[0]), *p, *q]
+    cols += [p[a] * q[b] for a in range(3) for b in range(3)]
+    cols += [p[a] * p[b] for a, b in _SYM]
+    cols += [q[a] * q[b] for a, b in _SYM]
+    return jnp.stack(cols, axis=1)
+
+
+def _scatter_not_collinear(C: dict, tol: float) -> jnp.ndarray:
+    # _not_collinear on a symmetric 3×3 held as {(a, b): value}, a ≤ b.
+    tr = C[(0, 0)] + C[(1, 1)] + C[(2, 2)]
+    inv2 = (
+        C[(0, 0)] * C[(1, 1)]
+        - C[(0, 1)] * C[(0, 1)]
+        + C[(0, 0)] * C[(2, 2)]
+        - C[(0, 2)] * C[(0, 2)]
+        + C[(1, 1)] * C[(2, 2)]
+        - C[(1, 2)] * C[(1, 2)]
+    )
+    return (tr > 0) & (inv2 > (tol * tol) * tr * tr)
+
+
+def kabsch_from_moments(
+    moments: jnp.ndarray, *, method: str = "horn_power", collinear_tol: float = 1e-3
+) -> KabschResult:
+    """``kabsch_umeyama`` (rigid, s = 1) from summed moments, for 0/1 weights (masks).
+
+    moments: (MOMENT_SIZE,) = Σ_i w_i point_moments(P, Q)_i with w_i ∈ {0, 1}, so that its
+    first entry Σ w is the number of points used. Returns the same KabschResult as
+    ``kabsch_umeyama(P, Q, w)`` up to float32 rounding: the covariances are taken about the
+    weighted centroids (S = Σ w p qᵀ / Σ w − p̄ q̄ᵀ); ok needs ≥ 3 points and neither P nor Q
+    collinear (the same test).
+    """
+    assert moments.shape == (MOMENT_SIZE,), moments.shape
+    if method not in METHODS:
+        raise ValueError(f"unknown Kabsch method {method!r}; choose one of {METHODS}")
+    m = moments
+    w_sum = m[0]
+    has_weight = w_sum > 0
+    inv = 1.0 / jnp.where(has_weight, w_sum, 1.0)
+    p_bar = [m[1 + a] * inv for a in range(3)]
+    q_bar = [m[4 + a] * inv for a in range(3)]
+    S = jnp.stack(
+        [
+            jnp.stack([m[7 + 3 * a + b] * inv - p_bar[a] * q_bar[b] for b in range(3)])
+            for a in range(3)
+        ]
+    )
+    C_p = {ab: m[16 + i] * inv - p_bar[ab[0]] * p_bar[ab[1]] for i, ab in enumerate(_SYM)}
+    C_q = {ab: m[22 + i] * inv - q_bar[ab[0]] * q_bar[ab[1]] for i, ab in enumerate(_SYM)}
+    R = rotation_from_covariance(S, method)
+    # t = q̄ − R p̄; residual: tr C_q + tr C_p − 2 Σ_ab R_ab S_ba (Σ w q̃ᵀ R p̃ / Σ w).
+    t = jnp.stack([q_bar[a] - (R[a, 0] * p_bar[0] + R[a, 1] * p_bar[1] + R[a, 2] * p_bar[2])
+                   for a in range(3)])  # fmt: skip
+    cross = sum(R[a, b] * S[b, a] for a in range(3) for b in range(3))
+    ms = (C_q[(0, 0)] + C_q[(1, 1)] + C_q[(2, 2)]) + (C_p[(0, 0)] + C_p[(1, 1)] + C_p[(2, 2)])
+    rms = jnp.sqrt(jnp.maximum(ms - 2.0 * cross, 0.0))
+    ok = (
+        (w_sum >= 2.5)  # ≥ 3 points: Σ w is an integer count here
+        & _scatter_not_collinear(C_p, collinear_tol)
+        & _scatter_not_collinear(C_q, collinear_tol)
+    )
+    return KabschResult(pose=Pose(R, t), scale=jnp.ones((), m.dtype), ok=ok, rms=rms)

@@ -11,14 +11,21 @@ Pipeline for one problem (vmap at the call site for batches):
    the triangle normal of P onto that of Q (both are null vectors of the rank-2 covariance)
    and is then a 2-D Procrustes rotation in the plane, cos/sin from two sums. Samples whose
    triangle is nearly degenerate (2·area / longest edge² below ``min_sample_sine``, in P or Q)
-   are rejected.
-4. Score all hypotheses with ONE (H, 16) × (16, N) product: ‖R p + t − q‖² = ‖p‖² + ‖q‖² +
-   ‖t‖² − 2 qᵀR p + 2 (Rᵀt)ᵀp − 2 tᵀq, i.e. 16 per-point features (q ⊗ p, p, q, 1) against 16
-   per-hypothesis coefficients; (H, N, 3) is never formed. MSAC cost Σ min(r², τ²).
+   are rejected. Written as scalar arithmetic on components (no dot_general, no reduction
+   over a size-3 axis), so under vmap all H fits are one elementwise fusion.
+4. Score all hypotheses: MSAC cost Σ_n min(‖R_h p_n + t_h − q_n‖², τ²), the residual written
+   out per (h, n) from the 12 numbers of (R_h, t_h) and the 6 of (p_n, q_n), summed over n
+   in the same expression: under vmap XLA emits one reduction fusion that reads (B, H, 12)
+   and (B, N, 6) and never writes (B, H, N) (nor (H, N, 3)). The direct form has no
+   cancellation, unlike the expanded ‖p‖² + ‖q‖² + ... product it replaced.
    (P. H. S. Torr and A. Zisserman, "MLESAC", CVIU 78, 2000, for the truncated cost.)
 5. Local optimisation (O. Chum, J. Matas, J. Kittler, "Locally optimized RANSAC", DAGM 2003):
    refit the best hypothesis by weighted Kabsch on its inliers, keep it if the MSAC cost does
-   not rise, ``lo_iterations`` rounds, then a final refit on all inliers.
+   not rise, ``lo_iterations`` rounds, then a final refit on all inliers. Each refit is
+   ``kabsch_from_moments`` of the inliers' summed moments: one pass over the points computes
+   a candidate's residuals, its MSAC cost and the moments of its inlier set together (no
+   gather of inliers, no second pass); a rejected refit leaves the moments, so the next
+   round repeats it exactly as re-evaluating the unchanged pose would.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass
-from kpservo.geometry.kabsch import METHODS, kabsch_umeyama
+from kpservo.geometry.kabsch import METHODS, kabsch_from_moments, point_moments
 from kpservo.geometry.se3 import Pose
 
 # Inlier distance on the 3-D residual ‖Q − (R P + t)‖, metres, for every caller (pixel level,
@@ -95,10 +102,24 @@ def sample_triples(key: jax.Array, valid: jnp.ndarray, num_samples: int) -> jnp.
     return order[ranks]
 
 
-def _safe_normalize(v: jnp.ndarray, fallback: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    n2 = _dot(v, v)
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _sub3(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _safe_normalize(v, fallback):
+    # v, fallback: 3-tuples of arrays -> (unit 3-tuple, |v|²)
+    n2 = _dot3(v, v)
     good = n2 > 0
-    return jnp.where(good, v / jnp.sqrt(jnp.where(good, n2, 1.0)), fallback), n2
+    inv = jax.lax.rsqrt(jnp.where(good, n2, 1.0))
+    return tuple(jnp.where(good, vi * inv, fi) for vi, fi in zip(v, fallback, strict=True)), n2
 
 
 def triangle_fit(
@@ -110,47 +131,58 @@ def triangle_fit(
     False when either triangle has 2·area / longest edge² < min_sine (near-collinear).
     For planar sets the LS rotation sends the normal of P to the normal of Q (both span the
     null spaces of the covariance), then is a 2-D Procrustes rotation in the plane.
+    Scalar arithmetic on components throughout (see the module docstring, step 3).
     """
     assert p.shape == (3, 3) and q.shape == (3, 3), (p.shape, q.shape)
-    ex = jnp.array([1.0, 0.0, 0.0], p.dtype)
-    ez = jnp.array([0.0, 0.0, 1.0], p.dtype)
+    zero = jnp.zeros_like(p[0, 0])
+    one = jnp.ones_like(zero)
+    ex = (one, zero, zero)
+    ez = (zero, zero, one)
 
     def frame(x):
-        e01 = x[1] - x[0]
-        e02 = x[2] - x[0]
-        e12 = x[2] - x[1]
-        normal = jnp.cross(e01, e02)
-        e3, area2_sq = _safe_normalize(normal, ez)  # area2_sq = (2·area)²
+        x0, x1, x2 = (tuple(x[i, a] for a in range(3)) for i in range(3))
+        e01 = _sub3(x1, x0)
+        e02 = _sub3(x2, x0)
+        e12 = _sub3(x2, x1)
+        e3, area2_sq = _safe_normalize(_cross(e01, e02), ez)  # area2_sq = (2·area)²
         e1, _ = _safe_normalize(e01, ex)
-        e1 = e1 - _dot(e1, e3) * e3  # exact orthogonality after the fallbacks
-        e1, _ = _safe_normalize(e1, jnp.cross(e3, ex + ez))
-        e2 = jnp.cross(e3, e1)
-        longest_sq = jnp.maximum(jnp.maximum(_dot(e01, e01), _dot(e02, e02)), _dot(e12, e12))
+        d13 = _dot3(e1, e3)
+        e1 = tuple(e1[a] - d13 * e3[a] for a in range(3))  # exact orthogonality after fallbacks
+        e1, _ = _safe_normalize(e1, _cross(e3, (ex[0] + ez[0], ex[1] + ez[1], ex[2] + ez[2])))
+        e2 = _cross(e3, e1)
+        longest_sq = jnp.maximum(jnp.maximum(_dot3(e01, e01), _dot3(e02, e02)), _dot3(e12, e12))
         # sqrt(area2_sq) / longest_sq ≥ min_sine, squared to avoid the root.
         good = (longest_sq > 0) & (area2_sq >= (min_sine * min_sine) * longest_sq * longest_sq)
-        return jnp.stack([e1, e2, e3], axis=1), good
+        mean = tuple((x0[a] + x1[a] + x2[a]) / 3.0 for a in range(3))
+        return (x0, x1, x2), mean, (e1, e2, e3), good
 
-    p_bar = jnp.mean(p, axis=0)
-    q_bar = jnp.mean(q, axis=0)
-    F_p, good_p = frame(p)
-    F_q, good_q = frame(q)
-    a = _mm(p - p_bar, F_p[:, :2])  # (3, 2) in-plane coordinates
-    b = _mm(q - q_bar, F_q[:, :2])
-    c = jnp.sum(a * b)
-    s = jnp.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    xp, p_bar, F_p, good_p = frame(p)
+    xq, q_bar, F_q, good_q = frame(q)
+    # In-plane coordinates a_i = ((p_i − p̄)·e1, (p_i − p̄)·e2), likewise b_i; then
+    # c = Σ a_i·b_i, s = Σ a_i × b_i (the 2-D Procrustes cos/sin).
+    c = zero
+    s = zero
+    for i in range(3):
+        dp = _sub3(xp[i], p_bar)
+        dq = _sub3(xq[i], q_bar)
+        a0, a1 = _dot3(dp, F_p[0]), _dot3(dp, F_p[1])
+        b0, b1 = _dot3(dq, F_q[0]), _dot3(dq, F_q[1])
+        c = c + (a0 * b0 + a1 * b1)
+        s = s + (a0 * b1 - a1 * b0)
     norm_sq = c * c + s * s
     has = norm_sq > 0
     inv = jnp.where(has, jax.lax.rsqrt(jnp.where(has, norm_sq, 1.0)), 1.0)
     c = jnp.where(has, c * inv, 1.0)
     s = jnp.where(has, s * inv, 0.0)
-    zero = jnp.zeros_like(c)
-    one = jnp.ones_like(c)
-    R2 = jnp.stack(
-        [jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])]
-    )
-    R = _mm(_mm(F_q, R2), F_p.T)
-    t = q_bar - _mm(R, p_bar)
-    return R, t, good_p & good_q
+    # R = F_q R2 F_pᵀ with R2 = [[c, −s, 0], [s, c, 0], [0, 0, 1]]; columns of F are e1, e2, e3.
+    g1 = tuple(c * F_q[0][a] + s * F_q[1][a] for a in range(3))  # F_q R2 column 0
+    g2 = tuple(-s * F_q[0][a] + c * F_q[1][a] for a in range(3))  # column 1
+    g3 = F_q[2]
+    R = [[g1[a] * F_p[0][b] + g2[a] * F_p[1][b] + g3[a] * F_p[2][b] for b in range(3)]
+         for a in range(3)]  # fmt: skip
+    t = [q_bar[a] - (R[a][0] * p_bar[0] + R[a][1] * p_bar[1] + R[a][2] * p_bar[2])
+         for a in range(3)]  # fmt: skip
+    return jnp.stack([jnp.stack(r) for r in R]), jnp.stack(t), good_p & good_q
 
 
 def residual_features(Pc: jnp.ndarray, Qc: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -172,9 +204,30 @@ def residual_coefficients(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
     return jnp.concatenate([-2.0 * R.reshape(9), 2.0 * _mm(R.T, t), -2.0 * t, _dot(t, t)[None]])
 
 
-def _squared_residuals(R, t, Pc, Qc):
-    d = _mm(Pc, R.T) + t - Qc
-    return jnp.sum(d * d, axis=1)
+def _residuals_sq(R, t, Pc, Qc):
+    """‖R p + t − q‖² written out per component. R (..., 3, 3) and t (..., 3) broadcast against
+    the points Pc, Qc (N, 3): a (3, 3) pose gives (N,), an (H, 3, 3) stack (H, N). Elementwise
+    only, so XLA fuses it into whatever reduces it."""
+    lead = R.shape[:-2]
+    ex = (slice(None),) * len(lead) + (None,)  # append a point axis to per-pose numbers
+    r2 = 0.0
+    for a in range(3):
+        d = (
+            R[..., a, 0][ex] * Pc[:, 0]
+            + R[..., a, 1][ex] * Pc[:, 1]
+            + R[..., a, 2][ex] * Pc[:, 2]
+            + (t[..., a][ex] - Qc[:, a])
+        )
+        r2 = r2 + d * d
+    return r2
+
+
+def _evaluate(R, t, Pc, Qc, valid, vf, tau_sq):
+    """One pass over the points for pose (R, t): (MSAC cost (), inlier moments (28,))."""
+    r2 = _residuals_sq(R, t, Pc, Qc)
+    cost = jnp.sum(jnp.minimum(r2, tau_sq) * vf)
+    w = (valid & (r2 < tau_sq)).astype(Pc.dtype)
+    return cost, jnp.sum(w[:, None] * point_moments(Pc, Qc), axis=0)
 
 
 def ransac_kabsch(
@@ -242,39 +295,34 @@ def ransac_kabsch(
     idx = sample_triples(key, valid, num_hypotheses)  # (H, 3)
     Rh, th, good = jax.vmap(triangle_fit, in_axes=(0, 0, None))(Pc[idx], Qc[idx], min_sample_sine)
 
-    # MSAC score of every hypothesis as one product.
-    feats, base = residual_features(Pc, Qc)
-    coefs = jax.vmap(residual_coefficients)(Rh, th)  # (H, 16)
-    r2 = base[None, :] + jnp.einsum("hf,nf->hn", coefs, feats, precision=_HIGHEST)
-    cost = jnp.sum(jnp.minimum(jnp.maximum(r2, 0.0), tau_sq) * vf[None, :], axis=1)
+    # MSAC score of every hypothesis: one fused reduction, (H, N) never stored.
+    cost = jnp.sum(jnp.minimum(_residuals_sq(Rh, th, Pc, Qc), tau_sq) * vf[None, :], axis=1)
     cost = jnp.where(good, cost, jnp.inf)
     best = jnp.argmin(cost)
     any_good = jnp.any(good)
     R, t, best_cost = Rh[best], th[best], cost[best]
 
-    def msac(R, t):
-        r2 = _squared_residuals(R, t, Pc, Qc)
-        return r2, jnp.sum(jnp.minimum(r2, tau_sq) * vf)
-
-    # Local optimisation, then the final refit (the same guarded step once more).
+    # Local optimisation, then the final refit (the same guarded step once more). The moments
+    # of the current pose's inlier set ride along: a rejected refit keeps them, and refitting
+    # the unchanged set gives the unchanged fit, as recomputing it from the pose would.
+    _, moments = _evaluate(R, t, Pc, Qc, valid, vf, tau_sq)
     for _ in range(int(lo_iterations) + 1):
-        r2_cur, _ = msac(R, t)
-        inl = valid & (r2_cur < tau_sq)
-        fit = kabsch_umeyama(Pc, Qc, inl.astype(dtype), method=method)
-        _, c_new = msac(fit.pose.R, fit.pose.t)
+        fit = kabsch_from_moments(moments, method=method)
+        c_new, m_new = _evaluate(fit.pose.R, fit.pose.t, Pc, Qc, valid, vf, tau_sq)
         accept = fit.ok & (c_new <= best_cost)
         R = jnp.where(accept, fit.pose.R, R)
         t = jnp.where(accept, fit.pose.t, t)
         best_cost = jnp.where(accept, c_new, best_cost)
+        moments = jnp.where(accept, m_new, moments)
     fit_ok = fit.ok  # the last (final) refit's inlier set is non-degenerate
 
-    r2_fin, _ = msac(R, t)
+    r2_fin = _residuals_sq(R, t, Pc, Qc)
     inliers = valid & (r2_fin < tau_sq)
     num = jnp.sum(inliers).astype(jnp.int32)
     rms = jnp.sqrt(jnp.sum(jnp.where(inliers, r2_fin, 0.0)) / jnp.maximum(num, 1).astype(dtype))
     ok = (n_valid >= 3) & any_good & fit_ok & (num >= jnp.maximum(min_inliers, 3))
     # Back to the original coordinates: q = R (p̃ + p̄) + t̃ + q̄.
-    t_world = t + q_bar - _mm(R, p_bar)
+    t_world = t + q_bar - (R[:, 0] * p_bar[0] + R[:, 1] * p_bar[1] + R[:, 2] * p_bar[2])
     pose = Pose(
         jnp.where(ok, R, jnp.eye(3, dtype=dtype)), jnp.where(ok, t_world, jnp.zeros(3, dtype))
     )

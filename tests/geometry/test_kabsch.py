@@ -216,3 +216,31 @@ def test_invariance_and_equivariance_property(cloud, rnd, seed):
     expected = G @ base.pose @ H.inverse()
     assert rotation_error_deg(moved.pose.R, expected.R) < 0.01
     np.testing.assert_allclose(moved.pose.t, expected.t, atol=5e-5)
+
+
+def test_fit_from_moments_equals_kabsch_umeyama_on_masks():
+    """kabsch_from_moments(Σ w · point_moments) is kabsch_umeyama(P, Q, w) for 0/1 masks,
+    degenerate masks (< 3 points, collinear) included."""
+    from kpservo.geometry.kabsch import kabsch_from_moments, point_moments
+
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        n = 50
+        P = rng.normal(size=(n, 3)) * 0.1
+        R = random_rotation(rng)
+        Q = P @ R.T + 0.05 + 0.002 * rng.normal(size=(n, 3))
+        w = (rng.random(n) < 0.6).astype(np.float32)
+        if trial == 4:
+            w[:] = 0
+            w[:2] = 1
+        if trial == 5:
+            P[:, 1:] = 0.0  # collinear P
+        P, Q = jnp.asarray(P, jnp.float32), jnp.asarray(Q, jnp.float32)
+        ref = kabsch_umeyama(P, Q, jnp.asarray(w))
+        got = jax.jit(lambda P, Q, w: kabsch_from_moments(
+            jnp.sum(w[:, None] * point_moments(P, Q), axis=0)))(P, Q, jnp.asarray(w))  # fmt: skip
+        assert bool(got.ok) == bool(ref.ok), trial
+        if bool(ref.ok):
+            np.testing.assert_allclose(np.asarray(got.R), np.asarray(ref.R), atol=5e-5)
+            np.testing.assert_allclose(np.asarray(got.t), np.asarray(ref.t), atol=5e-5)
+            np.testing.assert_allclose(float(got.rms), float(ref.rms), rtol=1e-2, atol=1e-5)

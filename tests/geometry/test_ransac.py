@@ -190,3 +190,34 @@ def test_bad_arguments_raise():
         ransac_kabsch(
             jax.random.key(0), P, P[:4], jnp.ones(5, bool), num_hypotheses=4, threshold=0.1
         )
+
+
+def test_fused_ransac_equals_todays_on_the_same_keys():
+    """The fused RANSAC (direct residual in one reduction, moment refits) against today's
+    (expanded 16-feature scoring, gathered Kabsch refits), kept verbatim in
+    _ransac_reference.py: same keys, same inliers and ok, poses within float32 rounding.
+    Outliers, invalid rows holding NaN, and too-few-valid problems included."""
+    import _ransac_reference as ref
+
+    rng = np.random.default_rng(11)
+    B, n = 48, 64
+    probs = [_problem(rng, n, r) for r in np.linspace(0.0, 0.6, B)]
+    P = np.stack([p[0] for p in probs]).astype(np.float32)
+    Q = np.stack([p[1] for p in probs]).astype(np.float32)
+    valid = rng.random((B, n)) > 0.1
+    valid[-2:, 2:] = False  # fewer than 3 valid points
+    P[~valid] = np.nan
+    keys = jax.random.split(jax.random.key(3), B)
+
+    def run(fn):
+        f = lambda k, p, q, v: fn(k, p, q, v, num_hypotheses=64, threshold=TAU)
+        return jax.jit(jax.vmap(f))(keys, jnp.asarray(P), jnp.asarray(Q), jnp.asarray(valid))
+
+    new, old = run(ransac_kabsch), run(ref.ransac_kabsch)
+    np.testing.assert_array_equal(np.asarray(new.ok), np.asarray(old.ok))
+    assert np.sum(np.asarray(old.ok)) >= B - 4
+    np.testing.assert_array_equal(np.asarray(new.inliers), np.asarray(old.inliers))
+    np.testing.assert_array_equal(np.asarray(new.num_inliers), np.asarray(old.num_inliers))
+    np.testing.assert_allclose(np.asarray(new.pose.R), np.asarray(old.pose.R), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(new.pose.t), np.asarray(old.pose.t), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(new.rms), np.asarray(old.rms), rtol=1e-3, atol=1e-6)

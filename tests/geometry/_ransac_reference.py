@@ -1,0 +1,291 @@
+"""TODAY'S (pre-speed-issue) RANSAC-KU, kept verbatim as the reference the fused one is tested
+against (tests/geometry/test_ransac.py, tests/batch/test_engine_equivalence.py).
+
+Original docstring: RANSAC around Kabsch–Umeyama (MSAC scoring, local optimisation), one
+problem per call.
+
+Pipeline for one problem (vmap at the call site for batches):
+
+1. Mask invalid rows (they may hold NaN) and centre P and Q on their valid centroids, so the
+   expanded residual below loses little to float32 cancellation.
+2. Draw ``num_hypotheses`` 3-point samples uniformly among the valid points, without repeats
+   inside a sample (sequential draw from shrinking ranges; O(H) random numbers, no sort of
+   H × N keys).
+3. Fit each sample in closed form, no eigensolver: for 3 points the least-squares rotation maps
+   the triangle normal of P onto that of Q (both are null vectors of the rank-2 covariance)
+   and is then a 2-D Procrustes rotation in the plane, cos/sin from two sums. Samples whose
+   triangle is nearly degenerate (2·area / longest edge² below ``min_sample_sine``, in P or Q)
+   are rejected.
+4. Score all hypotheses with ONE (H, 16) × (16, N) product: ‖R p + t − q‖² = ‖p‖² + ‖q‖² +
+   ‖t‖² − 2 qᵀR p + 2 (Rᵀt)ᵀp − 2 tᵀq, i.e. 16 per-point features (q ⊗ p, p, q, 1) against 16
+   per-hypothesis coefficients; (H, N, 3) is never formed. MSAC cost Σ min(r², τ²).
+   (P. H. S. Torr and A. Zisserman, "MLESAC", CVIU 78, 2000, for the truncated cost.)
+5. Local optimisation (O. Chum, J. Matas, J. Kittler, "Locally optimized RANSAC", DAGM 2003):
+   refit the best hypothesis by weighted Kabsch on its inliers, keep it if the MSAC cost does
+   not rise, ``lo_iterations`` rounds, then a final refit on all inliers.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from _kabsch_reference import METHODS, kabsch_umeyama
+
+from kpservo._struct import pytree_dataclass
+from kpservo.geometry.se3 import Pose
+
+# Inlier distance on the 3-D residual ‖Q − (R P + t)‖, metres, for every caller (pixel level,
+# batch engine, apps): 2 % depth noise at 1 m, sampled with a 5×5 median, leaves ~4 mm per
+# point; 2 cm keeps those and still rejects gross outliers (a keypoint on the wrong surface).
+DEFAULT_THRESHOLD_M = 0.02
+
+_HIGHEST = jax.lax.Precision.HIGHEST  # GPU float32 matmuls default to TF32 (~1e-3)
+
+
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=_HIGHEST)
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+@pytree_dataclass
+class RansacResult:
+    """Result of ``ransac_kabsch`` for one problem.
+
+    Attributes:
+        pose: ``Pose(R (3, 3), t (3,) metres)`` mapping P to Q (``q ≈ R p + t``); the identity
+            when ``ok`` is False.
+        inliers: (N,) bool, valid points with residual ‖R p + t − q‖ < threshold under the
+            final pose; all False when ``ok`` is False.
+        num_inliers: () int32, ``inliers.sum()``.
+        rms: () float, metres: RMS residual over the inliers (0 when there are none).
+        ok: () bool: ≥ 3 valid points, a non-degenerate sample, at least ``min_inliers``
+            inliers and a non-collinear inlier set.
+    """
+
+    pose: Pose
+    inliers: jnp.ndarray
+    num_inliers: jnp.ndarray
+    rms: jnp.ndarray
+    ok: jnp.ndarray
+
+
+def sample_triples(key: jax.Array, valid: jnp.ndarray, num_samples: int) -> jnp.ndarray:
+    """Uniform 3-subsets of the valid indices, three distinct indices per sample.
+
+    key: PRNG key; valid: (N,) bool -> (num_samples, 3) int32 indices into N. With fewer than
+    3 valid points the indices are still in range (but may repeat or be invalid).
+    """
+    (n_total,) = valid.shape
+    n = jnp.sum(valid).astype(jnp.int32)
+    # Valid indices first, in index order (stable), so rank k -> order[k].
+    order = jnp.argsort(~valid, stable=True).astype(jnp.int32)
+    u = jax.random.uniform(key, (num_samples, 3), dtype=jnp.float32)
+
+    def draw(ui, size):
+        k = jnp.floor(ui * size.astype(jnp.float32)).astype(jnp.int32)
+        return jnp.clip(k, 0, jnp.maximum(size - 1, 0))
+
+    a = draw(u[:, 0], n)
+    b = draw(u[:, 1], n - 1)
+    b = b + (b >= a)
+    c = draw(u[:, 2], n - 2)
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    c = c + (c >= lo)
+    c = c + (c >= hi)
+    ranks = jnp.clip(jnp.stack([a, b, c], axis=1), 0, n_total - 1)
+    return order[ranks]
+
+
+def _safe_normalize(v: jnp.ndarray, fallback: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    n2 = _dot(v, v)
+    good = n2 > 0
+    return jnp.where(good, v / jnp.sqrt(jnp.where(good, n2, 1.0)), fallback), n2
+
+
+def triangle_fit(
+    p: jnp.ndarray, q: jnp.ndarray, min_sine: float
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Closed-form least-squares rigid fit of 3 point pairs, no eigensolver.
+
+    p, q: (3, 3) rows are points (metres) -> (R (3, 3), t (3,), good () bool). ``good`` is
+    False when either triangle has 2·area / longest edge² < min_sine (near-collinear).
+    For planar sets the LS rotation sends the normal of P to the normal of Q (both span the
+    null spaces of the covariance), then is a 2-D Procrustes rotation in the plane.
+    """
+    assert p.shape == (3, 3) and q.shape == (3, 3), (p.shape, q.shape)
+    ex = jnp.array([1.0, 0.0, 0.0], p.dtype)
+    ez = jnp.array([0.0, 0.0, 1.0], p.dtype)
+
+    def frame(x):
+        e01 = x[1] - x[0]
+        e02 = x[2] - x[0]
+        e12 = x[2] - x[1]
+        normal = jnp.cross(e01, e02)
+        e3, area2_sq = _safe_normalize(normal, ez)  # area2_sq = (2·area)²
+        e1, _ = _safe_normalize(e01, ex)
+        e1 = e1 - _dot(e1, e3) * e3  # exact orthogonality after the fallbacks
+        e1, _ = _safe_normalize(e1, jnp.cross(e3, ex + ez))
+        e2 = jnp.cross(e3, e1)
+        longest_sq = jnp.maximum(jnp.maximum(_dot(e01, e01), _dot(e02, e02)), _dot(e12, e12))
+        # sqrt(area2_sq) / longest_sq ≥ min_sine, squared to avoid the root.
+        good = (longest_sq > 0) & (area2_sq >= (min_sine * min_sine) * longest_sq * longest_sq)
+        return jnp.stack([e1, e2, e3], axis=1), good
+
+    p_bar = jnp.mean(p, axis=0)
+    q_bar = jnp.mean(q, axis=0)
+    F_p, good_p = frame(p)
+    F_q, good_q = frame(q)
+    a = _mm(p - p_bar, F_p[:, :2])  # (3, 2) in-plane coordinates
+    b = _mm(q - q_bar, F_q[:, :2])
+    c = jnp.sum(a * b)
+    s = jnp.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    norm_sq = c * c + s * s
+    has = norm_sq > 0
+    inv = jnp.where(has, jax.lax.rsqrt(jnp.where(has, norm_sq, 1.0)), 1.0)
+    c = jnp.where(has, c * inv, 1.0)
+    s = jnp.where(has, s * inv, 0.0)
+    zero = jnp.zeros_like(c)
+    one = jnp.ones_like(c)
+    R2 = jnp.stack(
+        [jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])]
+    )
+    R = _mm(_mm(F_q, R2), F_p.T)
+    t = q_bar - _mm(R, p_bar)
+    return R, t, good_p & good_q
+
+
+def residual_features(Pc: jnp.ndarray, Qc: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Per-point features for the expanded squared residual.
+
+    Pc, Qc: (N, 3) centred points -> (features (N, 16): [q ⊗ p (9, q_a p_b at 3a + b), p, q, 1],
+    base (N,) = ‖p‖² + ‖q‖²).
+    """
+    n = Pc.shape[0]
+    qp = (Qc[:, :, None] * Pc[:, None, :]).reshape(n, 9)
+    feats = jnp.concatenate([qp, Pc, Qc, jnp.ones((n, 1), Pc.dtype)], axis=1)
+    base = jnp.sum(Pc * Pc, axis=1) + jnp.sum(Qc * Qc, axis=1)
+    return feats, base
+
+
+def residual_coefficients(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
+    """Coefficients matching ``residual_features``: R (3, 3), t (3,) -> (16,), so that
+    ‖R p + t − q‖² = base + features · coefficients."""
+    return jnp.concatenate([-2.0 * R.reshape(9), 2.0 * _mm(R.T, t), -2.0 * t, _dot(t, t)[None]])
+
+
+def _squared_residuals(R, t, Pc, Qc):
+    d = _mm(Pc, R.T) + t - Qc
+    return jnp.sum(d * d, axis=1)
+
+
+def ransac_kabsch(
+    key: jax.Array,
+    P: jnp.ndarray,
+    Q: jnp.ndarray,
+    valid: jnp.ndarray,
+    *,
+    num_hypotheses: int,
+    threshold: float | jnp.ndarray,
+    lo_iterations: int = 2,
+    min_inliers: int | jnp.ndarray = 6,
+    min_sample_sine: float = 0.1,
+    method: str = "horn_power",
+) -> RansacResult:
+    """Robust rigid fit q ≈ R p + t: RANSAC over 3-point samples, MSAC score, LO refits.
+
+    Args:
+        key: JAX PRNG key; the same key gives the same answer.
+        P: (N, 3) float, metres, reference-frame points.
+        Q: (N, 3) float, metres, current-frame points (row i corresponds to P row i).
+        valid: (N,) bool; rows with False (or non-finite P/Q) are ignored and may hold NaN.
+        num_hypotheses: static; number of minimal samples H.
+        threshold: inlier distance τ, metres (‖R p + t − q‖ < τ); may be traced.
+        lo_iterations: static; local-optimisation refits before the final refit.
+        min_inliers: fewer final inliers than max(min_inliers, 3) gives ok=False (may be
+            traced).
+            The default 6 follows the paper (the fewest it trusts for an RBT under RANSAC).
+        min_sample_sine: static; minimal samples with 2·area / longest edge² below this (in
+            P or Q) are rejected as near-collinear (equilateral: 0.87).
+        method: Kabsch rotation solver for the refits (see ``kabsch_umeyama``).
+
+    Returns:
+        RansacResult(pose, inliers (N,), num_inliers, rms, ok); finite in all cases.
+    """
+    P = jnp.asarray(P)
+    Q = jnp.asarray(Q)
+    valid = jnp.asarray(valid)
+    if P.ndim != 2 or P.shape[1] != 3 or Q.shape != P.shape:
+        raise ValueError(f"P and Q must both be (N, 3), got {P.shape} and {Q.shape}")
+    if valid.shape != (P.shape[0],) or valid.dtype != jnp.bool_:
+        raise ValueError(f"valid must be ({P.shape[0]},) bool, got {valid.shape} {valid.dtype}")
+    if int(num_hypotheses) < 1:
+        raise ValueError(f"num_hypotheses must be ≥ 1, got {num_hypotheses}")
+    if method not in METHODS:
+        raise ValueError(f"unknown Kabsch method {method!r}; choose one of {METHODS}")
+    num_hypotheses = int(num_hypotheses)
+    dtype = jnp.result_type(P.dtype, Q.dtype, jnp.float32)
+    P = P.astype(dtype)
+    Q = Q.astype(dtype)
+    tau_sq = jnp.asarray(threshold, dtype) ** 2
+
+    valid = valid & jnp.all(jnp.isfinite(P), axis=1) & jnp.all(jnp.isfinite(Q), axis=1)
+    P = jnp.where(valid[:, None], P, 0.0)
+    Q = jnp.where(valid[:, None], Q, 0.0)
+    n_valid = jnp.sum(valid)
+    inv_n = 1.0 / jnp.maximum(n_valid, 1).astype(dtype)
+    p_bar = jnp.sum(P, axis=0) * inv_n
+    q_bar = jnp.sum(Q, axis=0) * inv_n
+    Pc = jnp.where(valid[:, None], P - p_bar, 0.0)
+    Qc = jnp.where(valid[:, None], Q - q_bar, 0.0)
+    vf = valid.astype(dtype)
+
+    # Minimal samples and their closed-form fits (in centred coordinates).
+    idx = sample_triples(key, valid, num_hypotheses)  # (H, 3)
+    Rh, th, good = jax.vmap(triangle_fit, in_axes=(0, 0, None))(Pc[idx], Qc[idx], min_sample_sine)
+
+    # MSAC score of every hypothesis as one product.
+    feats, base = residual_features(Pc, Qc)
+    coefs = jax.vmap(residual_coefficients)(Rh, th)  # (H, 16)
+    r2 = base[None, :] + jnp.einsum("hf,nf->hn", coefs, feats, precision=_HIGHEST)
+    cost = jnp.sum(jnp.minimum(jnp.maximum(r2, 0.0), tau_sq) * vf[None, :], axis=1)
+    cost = jnp.where(good, cost, jnp.inf)
+    best = jnp.argmin(cost)
+    any_good = jnp.any(good)
+    R, t, best_cost = Rh[best], th[best], cost[best]
+
+    def msac(R, t):
+        r2 = _squared_residuals(R, t, Pc, Qc)
+        return r2, jnp.sum(jnp.minimum(r2, tau_sq) * vf)
+
+    # Local optimisation, then the final refit (the same guarded step once more).
+    for _ in range(int(lo_iterations) + 1):
+        r2_cur, _ = msac(R, t)
+        inl = valid & (r2_cur < tau_sq)
+        fit = kabsch_umeyama(Pc, Qc, inl.astype(dtype), method=method)
+        _, c_new = msac(fit.pose.R, fit.pose.t)
+        accept = fit.ok & (c_new <= best_cost)
+        R = jnp.where(accept, fit.pose.R, R)
+        t = jnp.where(accept, fit.pose.t, t)
+        best_cost = jnp.where(accept, c_new, best_cost)
+    fit_ok = fit.ok  # the last (final) refit's inlier set is non-degenerate
+
+    r2_fin, _ = msac(R, t)
+    inliers = valid & (r2_fin < tau_sq)
+    num = jnp.sum(inliers).astype(jnp.int32)
+    rms = jnp.sqrt(jnp.sum(jnp.where(inliers, r2_fin, 0.0)) / jnp.maximum(num, 1).astype(dtype))
+    ok = (n_valid >= 3) & any_good & fit_ok & (num >= jnp.maximum(min_inliers, 3))
+    # Back to the original coordinates: q = R (p̃ + p̄) + t̃ + q̄.
+    t_world = t + q_bar - _mm(R, p_bar)
+    pose = Pose(
+        jnp.where(ok, R, jnp.eye(3, dtype=dtype)), jnp.where(ok, t_world, jnp.zeros(3, dtype))
+    )
+    return RansacResult(
+        pose=pose,
+        inliers=inliers & ok,
+        num_inliers=jnp.where(ok, num, 0),
+        rms=jnp.where(ok, rms, 0.0),
+        ok=ok,
+    )
