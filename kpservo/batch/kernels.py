@@ -112,7 +112,9 @@ class WorldKernels:
 
     def __init__(self, config: EngineConfig):
         self.config = config
-        self.world = MJXWorld(config.world, init_fraction=config.ident_init_fraction)
+        self.world = MJXWorld(
+            config.world, init_fraction=config.ident_init_fraction, physics=config.physics
+        )
         self.observer = Observer(self.world)
         self.explore_config = ExploreConfig(steps=config.ident_steps, dt_s=config.dt_s)
         self.joint_range = jnp.asarray(self.world.joint_range)

@@ -71,6 +71,9 @@ class EngineConfig:
     # drive: translations first, then the rotation, as discovered dims are ordered.
     actuator_slots: tuple[int, int, int] = T_SHAPE_ACTUATOR_SLOTS
     expected_dims: tuple[int, int] = (2, 1)  # ground truth (d_t, d_r) of the T-shape
+    # Physics substeps: "auto" = the closed-form chain step where the model allows it (the
+    # T-shape does), else mjx.step; "mjx" forces mjx.step (kpservo.sim.mjx_world, PHYSICS).
+    physics: str = "auto"
 
     def __post_init__(self) -> None:
         def bad(name, why):
@@ -91,6 +94,8 @@ class EngineConfig:
                 bad(name, "must lie in [0, 1]")
         if not (self.tol_t_m > 0 and self.tol_r_deg > 0):
             bad("tol_t_m", "tolerances must be positive")
+        if self.physics not in ("auto", "chain", "mjx"):
+            bad("physics", "must be 'auto', 'chain' or 'mjx'")
         slots = self.actuator_slots
         if len(set(slots)) != 3 or not all(0 <= s < CONFIG_DIM for s in slots):
             bad("actuator_slots", f"need 3 distinct slots in 0..{CONFIG_DIM - 1}")

@@ -8,6 +8,19 @@ view check over every orientation the key may draw) happens once, in the constru
 
 Single-instance ``reset``/``step``; ``reset_jit``/``step_jit`` are them jitted, and
 ``reset_batch``/``step_batch`` their jitted vmaps (keys (B,), u (B, 3)).
+
+Physics (``physics=``): ``"mjx"`` runs ``mjx.step`` for every substep. ``"chain"`` runs the
+same integrator in closed form for what this model is: a contact-free, gravity-free chain of
+slide/hinge joints with a constant diagonal mass matrix, velocity actuators and soft joint
+limits, where MuJoCo's step reduces to per-joint scalar arithmetic (the constraint solve
+included: with a diagonal M each limit row is its own 1-D problem, whose Newton solution is
+closed form). ``mjx.step`` costs tens of kernels and a constraint-solver while loop (a
+device-to-host sync per iteration) per substep; this is one elementwise fusion for all
+substeps. ``"auto"`` (default) takes "chain" when the constructor's model checks pass (see
+``_chain_constants``), else "mjx". tests/sim/test_mjx_world.py checks "chain" against
+``mjx.step`` in and beyond the limits. After either, ``mjx.kinematics`` refreshes xpos/xmat;
+"chain" updates qpos, qvel, ctrl and time of ``mjx.Data`` and leaves the solver's scratch
+fields (qacc, efc_*, forces) as they were.
 """
 
 from __future__ import annotations
@@ -28,6 +41,7 @@ from kpservo.sim import tshape
 from kpservo.sim.camera import camera_pose_in_plane
 
 METRIC_KEYS = ("in_view", "min_margin_px")
+PHYSICS = ("auto", "chain", "mjx")
 
 
 @pytree_dataclass
@@ -81,8 +95,15 @@ class MJXWorld:
     Raises ValueError if some orientation the key may draw takes the body out of view.
     """
 
-    def __init__(self, config: tshape.TShapeConfig | None = None, init_fraction: float = 0.5):
+    def __init__(
+        self,
+        config: tshape.TShapeConfig | None = None,
+        init_fraction: float = 0.5,
+        physics: str = "auto",
+    ):
         self.config = config = config if config is not None else tshape.TShapeConfig()
+        if physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
         if not 0 <= init_fraction <= 1:
             raise ValueError(f"init_fraction must lie in [0, 1], got {init_fraction}")
         self.init_fraction = float(init_fraction)
@@ -95,6 +116,11 @@ class MJXWorld:
         # jax.distributed job, and a model there cannot be read elsewhere.
         self.model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "tshape")
+        chain, why = _chain_constants(self.mj_model)
+        if physics == "chain" and chain is None:
+            raise ValueError(f"physics='chain' does not fit this model: {why}")
+        self._chain = chain if physics != "mjx" else None
+        self.physics = "chain" if self._chain is not None else "mjx"
         self.joint_range = np.asarray(self.mj_model.jnt_range, np.float32).copy()
         self._hinge_xy = np.asarray(config.hinge_xy_m, np.float32)
         self._corners = tshape.top_face_corners(config).astype(np.float32)
@@ -243,10 +269,14 @@ class MJXWorld:
         if self.config.velocity_mode == "kinematic":
             data = data.replace(qvel=u)
 
-        def substep(d, _):
-            return mjx.step(self.model, d), None
+        if self._chain is not None:
+            data = _chain_steps(self._chain, data, self.config.substeps)
+        else:
 
-        data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
+            def substep(d, _):
+                return mjx.step(self.model, d), None
+
+            data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
         data = mjx.kinematics(self.model, data)  # xpos/xmat of the new qpos
         state = MJXState(
             data=data, T_cam_W=state.T_cam_W, key=state.key, step=state.step + 1, metrics={}
@@ -266,6 +296,150 @@ class MJXWorld:
     def intrinsics_array(self) -> np.ndarray:
         """(4,) float32 [fx, fy, cx, cy] of every world's camera."""
         return self._intr.copy()
+
+
+# --------------------------------------------------------------------------------------------
+# Closed-form substeps of a contact-free slide/hinge chain (physics="chain")
+# --------------------------------------------------------------------------------------------
+
+
+def _chain_constants(m: mujoco.MjModel) -> tuple[dict | None, str]:
+    """The per-joint constants of the closed-form step, or (None, why not).
+
+    Holds when: implicitfast; no contacts, equalities, gravity or other bias forces; only
+    slide/hinge joints (qpos = dof); no springs, damping, friction loss or armature-free
+    coupling (the mass matrix is diagonal and the same at every q); one unclamped velocity
+    actuator per joint (force kv (ctrl − q̇), gear 1, no activation).
+    """
+    if m.opt.integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+        return None, "integrator is not implicitfast"
+    if m.neq or m.ntendon or m.nu != m.nv or m.njnt != m.nv or m.na:
+        return None, "equalities, tendons, activations or not one actuator per joint"
+    if not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT and m.ngeom > 0:
+        contype = np.asarray(m.geom_contype) | np.asarray(m.geom_conaffinity)
+        if np.any(contype):
+            return None, "contacts are enabled"
+    if m.opt.enableflags or m.opt.disableflags & ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
+        return None, "option flags other than contact=disable"
+    slide, hinge = mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE
+    if not np.all(np.isin(m.jnt_type, (slide, hinge))):
+        return None, "joints other than slide/hinge"
+    if np.any(m.dof_damping) or np.any(m.dof_frictionloss) or np.any(m.jnt_stiffness):
+        return None, "joint damping, friction loss or stiffness"
+    if np.any(getattr(m, "jnt_actfrclimited", 0)):
+        return None, "actuator force limits on joints"
+    vel = (
+        np.all(m.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT)
+        and np.all(m.actuator_dyntype == mujoco.mjtDyn.mjDYN_NONE)
+        and np.all(m.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED)
+        and np.all(m.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
+        and np.all(m.actuator_trnid[:, 0] == np.arange(m.nu))
+        and np.allclose(m.actuator_gear[:, 0], 1.0)
+        and not np.any(m.actuator_gear[:, 1:])
+        and np.allclose(m.actuator_biasprm[:, 2], -m.actuator_gainprm[:, 0])
+        and not np.any(m.actuator_biasprm[:, :2])
+        and not np.any(m.actuator_ctrllimited)
+        and not np.any(m.actuator_forcelimited)
+    )
+    if not vel:
+        return None, "actuators are not plain velocity servos on the joints, in order"
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    masses = []
+    for k in range(3):
+        d.qpos[:] = 0.0 if k == 0 else rng.uniform(m.jnt_range[:, 0], m.jnt_range[:, 1])
+        d.qvel[:] = 0.0 if k == 0 else rng.normal(size=m.nv)
+        mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        if np.any(np.abs(M - np.diag(np.diag(M))) > 1e-9 * np.max(np.diag(M))):
+            return None, "the mass matrix is not diagonal"
+        if np.any(np.abs(d.qfrc_bias) > 1e-9) or np.any(np.abs(d.qfrc_passive) > 1e-9):
+            return None, "bias or passive forces (gravity, Coriolis, springs)"
+        masses.append(np.diag(M).copy())
+    if not np.allclose(masses[0], masses[1:], rtol=1e-9, atol=0):
+        return None, "the mass matrix changes with q"
+    f32 = lambda x: jnp.asarray(np.asarray(x, np.float64), jnp.float32)
+    limited = np.asarray(m.jnt_limited, bool)
+    big = np.float32(3e38)
+    lo = np.where(limited, m.jnt_range[:, 0], -big)
+    hi = np.where(limited, m.jnt_range[:, 1], big)
+    return {
+        "h": f32(m.opt.timestep),
+        "mass": f32(masses[0]),
+        "kv": f32(m.actuator_gainprm[:, 0]),
+        "lo": f32(lo),
+        "hi": f32(hi),
+        "limited": jnp.asarray(limited),
+        "margin": f32(m.jnt_margin),
+        "invweight": f32(m.dof_invweight0),
+        "solref": f32(m.jnt_solref),
+        "solimp": f32(m.jnt_solimp),
+    }, ""
+
+
+def _limit_kbi(c: dict, pos: jnp.ndarray):
+    """Stiffness, damping and impedance of the limit rows (as mjx.constraint._kbi). (nv,)"""
+    timeconst, dampratio = c["solref"][:, 0], c["solref"][:, 1]
+    timeconst = jnp.maximum(timeconst, 2 * c["h"])  # REFSAFE (on by default)
+    dmin, dmax, width, mid, power = (c["solimp"][:, i] for i in range(5))
+    dmin = jnp.clip(dmin, mujoco.mjMINIMP, mujoco.mjMAXIMP)
+    dmax = jnp.clip(dmax, mujoco.mjMINIMP, mujoco.mjMAXIMP)
+    width = jnp.maximum(mujoco.mjMINVAL, width)
+    mid = jnp.clip(mid, mujoco.mjMINIMP, mujoco.mjMAXIMP)
+    power = jnp.maximum(1, power)
+    k = 1 / (dmax * dmax * timeconst * timeconst * dampratio * dampratio)
+    b = 2 / (dmax * timeconst)
+    k = jnp.where(c["solref"][:, 0] <= 0, -c["solref"][:, 0] / (dmax * dmax), k)
+    b = jnp.where(c["solref"][:, 1] <= 0, -c["solref"][:, 1] / dmax, b)
+    x = jnp.abs(pos) / width
+    imp_a = (1.0 / jnp.power(mid, power - 1)) * jnp.power(x, power)
+    imp_b = 1 - (1.0 / jnp.power(1 - mid, power - 1)) * jnp.power(jnp.maximum(1 - x, 0.0), power)
+    imp = dmin + jnp.where(x < mid, imp_a, imp_b) * (dmax - dmin)
+    imp = jnp.clip(imp, dmin, dmax)
+    imp = jnp.where(x > 1.0, dmax, imp)
+    return k, b, imp
+
+
+def chain_substep(c: dict, q: jnp.ndarray, v: jnp.ndarray, u: jnp.ndarray):
+    """One implicitfast step of the chain: (q, v, ctrl u), (nv,) each -> (q', v').
+
+    MuJoCo's step, joint by joint (M diagonal, so nothing couples the joints):
+    actuator force f = kv (u − v); unconstrained acceleration a0 = f / m; a violated limit
+    (pos = min(q − lo, hi − q) − margin < 0, sign s toward the inside) is a soft row with
+    reference acceleration aref = −b s v − k·imp·pos and D = 1 / max(invweight0 (1 − imp)/imp,
+    mjMINVAL); the primal problem min ½ m (a − a0)² + ½ D min(s a − aref, 0)² gives
+    force = D (aref − s a0) m / (m + D) when s a0 < aref, else 0 (the Newton solver's exact
+    answer); implicitfast then takes a = (f + s·force) / (m + h kv), v' = v + h a,
+    q' = q + h v'. (MuJoCo documentation, "Computation": constraint model and solver;
+    mjx/_src/constraint.py, solver.py, forward.py.)
+    """
+    h, m, kv = c["h"], c["mass"], c["kv"]
+    f = kv * u - kv * v
+    a0 = f / m
+    dist_min = q - c["lo"]
+    dist_max = c["hi"] - q
+    pos = jnp.minimum(dist_min, dist_max) - c["margin"]
+    active = c["limited"] & (pos < 0)
+    s = jnp.where(dist_min < dist_max, 1.0, -1.0)
+    k, b, imp = _limit_kbi(c, pos)
+    r = jnp.maximum(c["invweight"] * (1 - imp) / imp, mujoco.mjMINVAL)
+    D = 1.0 / r
+    aref = -b * (s * v) - k * imp * pos
+    jar0 = s * a0 - aref
+    push = active & (jar0 < 0)
+    force = jnp.where(push, -D * jar0 * m / (m + D), 0.0)
+    a = (f + s * force) / (m + h * kv)
+    v = v + h * a
+    return q + h * v, v
+
+
+def _chain_steps(c: dict, data: mjx.Data, substeps: int) -> mjx.Data:
+    q, v, u, time = data.qpos, data.qvel, data.ctrl, data.time
+    for _ in range(substeps):  # unrolled: a few scalar ops per joint, one fusion in all
+        q, v = chain_substep(c, q, v, u)
+        time = time + c["h"]
+    return data.replace(qpos=q, qvel=v, time=time)
 
 
 def body_pose_cam(state: MJXState, body_id: int) -> Pose:

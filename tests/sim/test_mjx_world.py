@@ -90,3 +90,68 @@ def test_batch_world_rejects_planes_out_of_view():
     with pytest.raises(ValueError, match="background"):
         MJXWorld(tshape.TShapeConfig(max_tilt_deg=45.0, slide_range_m=0.05))
     assert math.isclose(MJXWorld().config.max_tilt_deg, 30.0)
+
+
+def test_chain_physics_is_taken_and_matches_mjx_step_in_and_beyond_the_limits(world):
+    """physics="chain" (the default here) against mjx.step, substep by substep, from states
+    inside the range, on it and past it (limit rows active), kinematic and lagging velocities,
+    commands pushing into the limits and away from them."""
+    from mujoco import mjx
+
+    from kpservo.sim.mjx_world import _chain_constants, chain_substep
+
+    assert world.physics == "chain"
+    chain, why = _chain_constants(world.mj_model)
+    assert chain is not None, why
+    rng = np.random.default_rng(7)
+    lo, hi = world.joint_range[:, 0], world.joint_range[:, 1]
+    n = 64
+    span = hi - lo
+    q = rng.uniform(lo - 0.02 * span, hi + 0.02 * span, (n, 3))
+    q[: n // 4] = np.where(rng.random((n // 4, 3)) < 0.5, lo, hi)  # exactly on a limit
+    q[n // 4 : n // 2] = np.where(rng.random((n // 4, 3)) < 0.5, lo - 1e-4, hi + 1e-4)  # width
+    v = rng.normal(0, 1, (n, 3)) * np.array([0.3, 0.3, 3.0])
+    u = np.where(rng.random((n, 3)) < 0.5, v, rng.normal(0, 1, (n, 3)) * [0.3, 0.3, 3.0])
+    q, v, u = (jnp.asarray(x, jnp.float32) for x in (q, v, u))
+    data0 = mjx.make_data(world.model)
+
+    @jax.jit
+    @jax.vmap
+    def ref(q, v, u):
+        d = data0.replace(qpos=q, qvel=v, ctrl=u)
+        out = []
+        for _ in range(5):
+            d = mjx.step(world.model, d)
+            out.append((d.qpos, d.qvel))
+        return out
+
+    @jax.jit
+    @jax.vmap
+    def fast(q, v, u):
+        out = []
+        for _ in range(5):
+            q, v = chain_substep(chain, q, v, u)
+            out.append((q, v))
+        return out
+
+    for (q_r, v_r), (q_f, v_f) in zip(ref(q, v, u), fast(q, v, u), strict=True):
+        np.testing.assert_allclose(np.asarray(q_f), np.asarray(q_r), rtol=0, atol=2e-6)
+        np.testing.assert_allclose(np.asarray(v_f), np.asarray(v_r), rtol=1e-4, atol=2e-5)
+
+
+def test_chain_and_mjx_worlds_step_alike():
+    """A whole control step (reset, substeps, kinematics, metrics) of both physics paths."""
+    cfg = tshape.TShapeConfig(seed=3)
+    fast, ref = MJXWorld(cfg, physics="chain"), MJXWorld(cfg, physics="mjx")
+    assert ref.physics == "mjx"
+    keys = jax.random.split(jax.random.key(4), 16)
+    s_f, s_r = fast.reset_batch(keys), ref.reset_batch(keys)
+    u = jax.random.normal(jax.random.key(5), (16, 3)) * jnp.array([0.3, 0.3, 3.0])
+    for _ in range(4):
+        s_f, s_r = fast.step_batch(s_f, u), ref.step_batch(s_r, u)
+    for a, b in ((s_f.data.qpos, s_r.data.qpos), (s_f.data.xmat, s_r.data.xmat),
+                 (s_f.data.xpos, s_r.data.xpos), (s_f.data.time, s_r.data.time)):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(s_f.metrics["in_view"], s_r.metrics["in_view"])
+    with pytest.raises(ValueError, match="physics"):
+        MJXWorld(cfg, physics="fast")
