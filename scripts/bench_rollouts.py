@@ -382,7 +382,12 @@ class EngineBench:
 
         from mujoco import mjx
 
+        zero_u = jnp.zeros(3, jnp.float32)
+        chain = world.physics == "chain"
+
         def substep(c):
+            if chain:  # the closed-form substeps are unrolled: one control step's physics
+                return world.step(c.world, zero_u).data.xpos
             return mjx.step(world.model, c.world.data).qpos
 
         def kin(c):
@@ -400,16 +405,21 @@ class EngineBench:
             f_c, b_c = cost(control_only, problem1, carry1)
             f_s, b_s = cost(substep, carry1)
             f_k, b_k = cost(kin, carry1)
+        # chain: world.step is the whole control step (substeps + kinematics); mjx: XLA counts
+        # the scanned substep once, so one substep × substeps plus the kinematics refresh.
+        f_phys = f_s if chain else cfg.substeps * f_s + f_k
+        b_phys = b_s if chain else cfg.substeps * b_s + b_k
         per_world = lambda tree: sum(x.nbytes for x in jax.tree_util.tree_leaves(tree)) / b
         return {
             # Compulsory traffic: the carry read and written once, the constants read once.
             "bytes_compulsory_per_step": 2 * per_world(carry) + per_world(problem),
             "flops_control": f_c,
             "bytes_control": b_c,
-            "flops_physics": cfg.substeps * f_s + f_k,
-            "bytes_physics": cfg.substeps * b_s + b_k,
-            "flops_per_step": f_c + cfg.substeps * f_s + f_k,
-            "bytes_per_step": b_c + cfg.substeps * b_s + b_k,
+            "physics": world.physics,
+            "flops_physics": f_phys,
+            "bytes_physics": b_phys,
+            "flops_per_step": f_c + f_phys,
+            "bytes_per_step": b_c + b_phys,
         }
 
 
@@ -524,6 +534,9 @@ def main(argv=None) -> int:
         bound="compute" if t_flop >= t_byte else "memory",
         best_fraction_of_floor=best["steps_per_s"] / floor_rate,
     )
+    cost["best_fraction_of_all_bytes_floor"] = (
+        best["steps_per_s"] / cost["floor_if_all_bytes_from_memory_steps_per_s"]
+    )
     print(
         f"\nper control step: {cost['flops_per_step'] / 1e6:.3f} MFLOP "
         f"(control {cost['flops_control'] / 1e6:.3f}, physics {cost['flops_physics'] / 1e6:.3f}; "
@@ -534,6 +547,11 @@ def main(argv=None) -> int:
     print(
         f"floor: {_fmt_rate(floor_rate)} steps/s ({cost['bound']}-bound); best measured "
         f"{_fmt_rate(best['steps_per_s'])} = {100 * cost['best_fraction_of_floor']:.1f} % of it"
+    )
+    print(
+        f"floor if every byte XLA counts went through memory: "
+        f"{_fmt_rate(cost['floor_if_all_bytes_from_memory_steps_per_s'])} steps/s; best "
+        f"measured = {100 * cost['best_fraction_of_all_bytes_floor']:.1f} % of it"
     )
 
     # Scaling with N and H.
