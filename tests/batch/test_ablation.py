@@ -56,9 +56,10 @@ def test_ablation_configs_compose_and_paper_is_paper_scale():
     p = to_conf(compose(["ablation=paper"]))
     cells = ablation.expand_cells(p)
     hyd = compose(["ablation=paper"], hydra_node=True).hydra
-    assert str(hyd.mode).endswith("MULTIRUN") and hyd.launcher._target_.endswith("JoblibLauncher")
-    profiles = hyd.sweeper.params["cell.profile"].split(",")
-    assert len(profiles) == 4
+    # One job: every axis, the four profiles included, is traced (one compiled program).
+    assert not str(hyd.mode).endswith("MULTIRUN")
+    profiles = sorted({c["profile"] for c in cells})
+    assert len(profiles) == 4 and len(cells) == 4 * 5 * 3
     assert len({c["pixel_sigma_px"] for c in cells}) == 5
     assert len({c["gains"] for c in cells}) == 3
     assert p.worlds == 256
