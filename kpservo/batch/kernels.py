@@ -46,7 +46,7 @@ from kpservo.identify import CONFIG_DIM, ConfigSpace, discover_config_space, fit
 from kpservo.identify.configspace import TRACKED_NOISE_FLOOR_R_RAD
 from kpservo.sim import observe
 from kpservo.sim.explore import ExploreConfig, explore_jax
-from kpservo.sim.mjx_world import MJXState, MJXWorld
+from kpservo.sim.mjx_world import MJXState, MJXWorld, matmul3
 
 # ---------------------------------------------------------------------------------------------
 # Observation model adapter, geometry helpers
@@ -87,7 +87,7 @@ def _angle_between_lines_deg(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
 
 def _pose_error(T: Pose, T_goal: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:
     """True error of body pose T vs T_goal: (‖t − t*‖ metres, angle(R R*ᵀ) radians)."""
-    return jnp.linalg.norm(T.t - T_goal.t), so3.angle(T.R @ T_goal.R.T)
+    return jnp.linalg.norm(T.t - T_goal.t), so3.angle(matmul3(T.R, T_goal.R.T))
 
 
 class _Reference(NamedTuple):

@@ -69,12 +69,29 @@ class MJXState:
 # --------------------------------------------------------------------------------------------
 
 
+def matmul3(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
+    """A (..., m, k) @ B (..., k, n) for small k, as k broadcast multiply-adds: exact float32
+    (no TF32 dot on GPU) and elementwise, so XLA fuses it instead of launching a tiny GEMM."""
+    out = A[..., :, 0, None] * B[..., None, 0, :]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k, None] * B[..., None, k, :]
+    return out
+
+
+def matvec3(A: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
+    """A (..., m, k) @ x (..., k) as k multiply-adds (see ``matmul3``)."""
+    out = A[..., :, 0] * x[..., None, 0]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k] * x[..., None, k]
+    return out
+
+
 def body_pose_plane_jax(q: jnp.ndarray, hinge_xy: jnp.ndarray) -> Pose:
     """T_W_B at q = (q1 m, q2 m, q3 rad): Rz(q3)(p - a) + a + (q1, q2, 0). q: (3,)."""
     assert q.shape == (3,), q.shape
     a = jnp.concatenate([hinge_xy, jnp.zeros(1, q.dtype)])
     R = so3.rot_z(q[2])
-    return Pose(R, a - R @ a + jnp.concatenate([q[:2], jnp.zeros(1, q.dtype)]))
+    return Pose(R, a - matvec3(R, a) + jnp.concatenate([q[:2], jnp.zeros(1, q.dtype)]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,17 +288,33 @@ class MJXWorld:
 
         if self._chain is not None:
             data = _chain_steps(self._chain, data, self.config.substeps)
+            data = self._chain_kinematics(data)
         else:
 
             def substep(d, _):
                 return mjx.step(self.model, d), None
 
             data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
-        data = mjx.kinematics(self.model, data)  # xpos/xmat of the new qpos
+            data = mjx.kinematics(self.model, data)  # xpos/xmat of the new qpos
         state = MJXState(
             data=data, T_cam_W=state.T_cam_W, key=state.key, step=state.step + 1, metrics={}
         )
         return _with_metrics(self, state)
+
+    def _chain_kinematics(self, data: mjx.Data) -> mjx.Data:
+        # The T's body frame in closed form (body_pose_plane_jax; the test of pose_from_q
+        # against mjx.kinematics holds it to MJX's): xpos, xmat, xquat of the body. The other
+        # derived frames (geoms, inertial) stay as reset left them: nothing here reads them.
+        T = body_pose_plane_jax(data.qpos, jnp.asarray(self._hinge_xy))
+        half = 0.5 * data.qpos[2]
+        zero = jnp.zeros_like(half)
+        quat = jnp.stack([jnp.cos(half), zero, zero, jnp.sin(half)])
+        b = self.body_id
+        return data.replace(
+            xpos=data.xpos.at[b].set(T.t),
+            xmat=data.xmat.at[b].set(T.R.reshape(data.xmat.shape[1:])),
+            xquat=data.xquat.at[b].set(quat),
+        )
 
     def body_pose_cam(self, state: MJXState) -> Pose:
         """T_cam_B from the MJX body pose (xpos, xmat of the T): p_cam = R p_B + t."""
@@ -290,7 +323,7 @@ class MJXWorld:
     def pose_from_q(self, T_cam_W: Pose, q: jnp.ndarray) -> Pose:
         """T_cam_B at joint positions q (3,), by forward kinematics without MJX."""
         T_W_B = body_pose_plane_jax(q, jnp.asarray(self._hinge_xy))
-        return Pose(T_cam_W.R @ T_W_B.R, T_cam_W.R @ T_W_B.t + T_cam_W.t)
+        return Pose(matmul3(T_cam_W.R, T_W_B.R), matvec3(T_cam_W.R, T_W_B.t) + T_cam_W.t)
 
     @property
     def intrinsics_array(self) -> np.ndarray:
@@ -446,12 +479,13 @@ def body_pose_cam(state: MJXState, body_id: int) -> Pose:
     """T_cam_B of one world from ``data.xpos``/``data.xmat`` (single instance; vmap it)."""
     R_wb = state.data.xmat[body_id].reshape(3, 3)
     t_wb = state.data.xpos[body_id]
-    return Pose(state.T_cam_W.R @ R_wb, state.T_cam_W.R @ t_wb + state.T_cam_W.t)
+    R_cw = state.T_cam_W.R
+    return Pose(matmul3(R_cw, R_wb), matvec3(R_cw, t_wb) + state.T_cam_W.t)
 
 
 def _with_metrics(world: MJXWorld, state: MJXState) -> MJXState:
     T = body_pose_cam(state, world.body_id)
-    pc = jnp.asarray(world._corners) @ T.R.T + T.t
+    pc = matvec3(T.R, jnp.asarray(world._corners)) + T.t  # (8, 3)
     fx, fy, cx, cy = (world._intr[i] for i in range(4))
     z = jnp.maximum(pc[:, 2], 1e-6)
     u, v = project_points(pc, fx, fy, cx, cy, z=z).T
