@@ -13,11 +13,13 @@ Pipeline for one problem (vmap at the call site for batches):
    triangle is nearly degenerate (2·area / longest edge² below ``min_sample_sine``, in P or Q)
    are rejected. Written as scalar arithmetic on components (no dot_general, no reduction
    over a size-3 axis), so under vmap all H fits are one elementwise fusion.
-4. Score all hypotheses: MSAC cost Σ_n min(‖R_h p_n + t_h − q_n‖², τ²), the residual written
-   out per (h, n) from the 12 numbers of (R_h, t_h) and the 6 of (p_n, q_n), summed over n
-   in the same expression: under vmap XLA emits one reduction fusion that reads (B, H, 12)
-   and (B, N, 6) and never writes (B, H, N) (nor (H, N, 3)). The direct form has no
-   cancellation, unlike the expanded ‖p‖² + ‖q‖² + ... product it replaced.
+4. Score all hypotheses: MSAC cost Σ_n min(‖R_h p_n + t_h − q_n‖², τ²). On GPU the residual
+   is written out per (h, n) from the 12 numbers of (R_h, t_h) and the 6 of (p_n, q_n) and
+   summed over n in the same expression: under vmap XLA emits one reduction fusion that reads
+   (B, H, 12) and (B, N, 6) and never writes (B, H, N) (nor (H, N, 3)); the direct form also
+   has no cancellation. On CPU, where XLA runs such a fusion as scalar loops, it is the
+   expanded form ‖p‖² + ‖q‖² + ‖t‖² − 2 qᵀR p + 2 (Rᵀt)ᵀp − 2 tᵀq as ONE (H, 16) × (16, N)
+   GEMM (16 per-point features q ⊗ p, p, q, 1; (H, N, 3) is never formed).
    (P. H. S. Torr and A. Zisserman, "MLESAC", CVIU 78, 2000, for the truncated cost.)
 5. Local optimisation (O. Chum, J. Matas, J. Kittler, "Locally optimized RANSAC", DAGM 2003):
    refit the best hypothesis by weighted Kabsch on its inliers, keep it if the MSAC cost does
@@ -222,8 +224,36 @@ def _residuals_sq(R, t, Pc, Qc):
     return r2
 
 
+def score_fused(Rh, th, Pc, Qc, vf, tau_sq):
+    """MSAC costs (H,) of poses Rh (H, 3, 3), th (H, 3) on centred points Pc, Qc (N, 3)
+    (weights vf (N,)): the direct residual and the truncated sum in one expression, so XLA
+    emits one reduction fusion and never stores (H, N). The GPU form."""
+    return jnp.sum(jnp.minimum(_residuals_sq(Rh, th, Pc, Qc), tau_sq) * vf[None, :], axis=1)
+
+
+def score_expanded(Rh, th, Pc, Qc, vf, tau_sq):
+    """The same costs through the expanded residual as one (H, 16) × (16, N) product
+    (``residual_features``): a GEMM, then a reduction over (H, N). The CPU form: XLA:CPU runs
+    the fused reduction of ``score_fused`` as scalar loops, several times slower than Eigen's
+    GEMM here; on GPU the GEMM writes (B, H, N) through memory, which the fused form avoids."""
+    feats, base = residual_features(Pc, Qc)
+    coefs = jax.vmap(residual_coefficients)(Rh, th)  # (H, 16)
+    r2 = base[None, :] + jnp.einsum("hf,nf->hn", coefs, feats, precision=_HIGHEST)
+    return jnp.sum(jnp.minimum(jnp.maximum(r2, 0.0), tau_sq) * vf[None, :], axis=1)
+
+
+def score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq):
+    """MSAC costs (H,): ``score_expanded`` when compiled for the CPU, ``score_fused``
+    elsewhere (chosen at lowering by ``lax.platform_dependent``; equal up to float32
+    rounding, tests/geometry/test_ransac.py)."""
+    return jax.lax.platform_dependent(
+        Rh, th, Pc, Qc, vf, tau_sq, cpu=score_expanded, default=score_fused
+    )
+
+
 def _evaluate(R, t, Pc, Qc, valid, vf, tau_sq):
     """One pass over the points for pose (R, t): (MSAC cost (), inlier moments (28,))."""
+    R, t = jax.lax.optimization_barrier((R, t))  # solved once, not once per point
     r2 = _residuals_sq(R, t, Pc, Qc)
     cost = jnp.sum(jnp.minimum(r2, tau_sq) * vf)
     w = (valid & (r2 < tau_sq)).astype(Pc.dtype)
@@ -294,10 +324,12 @@ def ransac_kabsch(
     # Minimal samples and their closed-form fits (in centred coordinates).
     idx = sample_triples(key, valid, num_hypotheses)  # (H, 3)
     Rh, th, good = jax.vmap(triangle_fit, in_axes=(0, 0, None))(Pc[idx], Qc[idx], min_sample_sine)
+    # The fits are stored ((B, H, 12) floats) before scoring: fused into the scoring
+    # reduction, XLA would recompute each fit's tail once per point (× N).
+    Rh, th = jax.lax.optimization_barrier((Rh, th))
 
-    # MSAC score of every hypothesis: one fused reduction, (H, N) never stored.
-    cost = jnp.sum(jnp.minimum(_residuals_sq(Rh, th, Pc, Qc), tau_sq) * vf[None, :], axis=1)
-    cost = jnp.where(good, cost, jnp.inf)
+    # MSAC score of every hypothesis (see score_hypotheses for the two forms).
+    cost = jnp.where(good, score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq), jnp.inf)
     best = jnp.argmin(cost)
     any_good = jnp.any(good)
     R, t, best_cost = Rh[best], th[best], cost[best]
@@ -316,6 +348,7 @@ def ransac_kabsch(
         moments = jnp.where(accept, m_new, moments)
     fit_ok = fit.ok  # the last (final) refit's inlier set is non-degenerate
 
+    R, t = jax.lax.optimization_barrier((R, t))
     r2_fin = _residuals_sq(R, t, Pc, Qc)
     inliers = valid & (r2_fin < tau_sq)
     num = jnp.sum(inliers).astype(jnp.int32)
