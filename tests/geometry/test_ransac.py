@@ -221,3 +221,26 @@ def test_fused_ransac_equals_todays_on_the_same_keys():
     np.testing.assert_allclose(np.asarray(new.pose.R), np.asarray(old.pose.R), atol=2e-5)
     np.testing.assert_allclose(np.asarray(new.pose.t), np.asarray(old.pose.t), atol=2e-5)
     np.testing.assert_allclose(np.asarray(new.rms), np.asarray(old.rms), rtol=1e-3, atol=1e-6)
+
+
+def test_fused_and_expanded_scoring_agree():
+    """score_fused (the GPU form: direct residual, one reduction) and score_expanded (the CPU
+    form: one (H, 16) × (16, N) GEMM) give the same MSAC costs up to float32 rounding."""
+    from scipy.spatial.transform import Rotation as SciRot
+
+    from kpservo.geometry.ransac import score_expanded, score_fused
+
+    rng = np.random.default_rng(2)
+    P, Q, R, _, _ = _problem(rng, 100, 0.0)
+    Pc = jnp.asarray(P - P.mean(0), jnp.float32)
+    Qc = jnp.asarray(Q - Q.mean(0), jnp.float32)
+    # Hypotheses around the true rotation (0–3°, 0–5 mm off): costs spread below saturation.
+    small = [SciRot.from_rotvec(rng.normal(size=3) * 0.03).as_matrix() for _ in range(64)]
+    Rh = jnp.asarray(np.stack([R @ d for d in small]), jnp.float32)
+    th = jnp.asarray(rng.normal(size=(64, 3)) * 0.005, jnp.float32)
+    vf = jnp.asarray(rng.random(100) > 0.2, jnp.float32)
+    tau_sq = jnp.float32(TAU**2)
+    a = np.asarray(jax.jit(score_fused)(Rh, th, Pc, Qc, vf, tau_sq))
+    b = np.asarray(jax.jit(score_expanded)(Rh, th, Pc, Qc, vf, tau_sq))
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-8)
+    assert np.ptp(a) > 0
