@@ -84,6 +84,9 @@ class EngineConfig:
     # (identification.refine_reference_points); 1 and 0: the single observation, as the paper.
     reference_frames: int = 30
     reference_passes: int = 3
+    # Physics substeps: "auto" = the closed-form chain step where the model allows it (the
+    # T-shape does), else mjx.step; "mjx" forces mjx.step (kpservo.sim.mjx_world, PHYSICS).
+    physics: str = "auto"
 
     def __post_init__(self) -> None:
         def bad(name, why):
@@ -108,6 +111,8 @@ class EngineConfig:
             bad("estimator", "must be 'reprojection' or 'ku'")
         if self.reference_frames < 1 or self.reference_passes < 0:
             bad("reference_frames", "need reference_frames >= 1 and reference_passes >= 0")
+        if self.physics not in ("auto", "chain", "mjx"):
+            bad("physics", "must be 'auto', 'chain' or 'mjx'")
         slots = self.actuator_slots
         if len(set(slots)) != 3 or not all(0 <= s < CONFIG_DIM for s in slots):
             bad("actuator_slots", f"need 3 distinct slots in 0..{CONFIG_DIM - 1}")
