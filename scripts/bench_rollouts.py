@@ -454,6 +454,9 @@ def main(argv=None) -> int:
     ap.add_argument("--substeps", type=int, default=10)
     ap.add_argument("--scaling-batch", type=int, default=None, help="B of the N/H scaling")
     ap.add_argument("--no-scaling", action="store_true", help="skip the N and H scaling")
+    ap.add_argument("--estimator", choices=["reprojection", "ku"], default=EngineConfig.estimator,
+                    help="the engine's pose estimator (ku: RANSAC-KU alone, the workload the "
+                    "floors and the loop baseline were written for)")  # fmt: skip
     ap.add_argument(
         "--devices", type=str, default=None, help="comma list of device counts, e.g. 1,2,4,8"
     )
@@ -475,7 +478,8 @@ def main(argv=None) -> int:
         batches = [b for b in batches if b in (1, 16, 256, 1024)]
 
     world = dataclasses.replace(EngineConfig().world, substeps=args.substeps)
-    config = EngineConfig(world=world, num_keypoints=args.keypoints, num_hypotheses=args.hypotheses)
+    config = EngineConfig(world=world, num_keypoints=args.keypoints, num_hypotheses=args.hypotheses,
+                          estimator=args.estimator)  # fmt: skip
     params = make_params()
     info = machine()
     print(f"machine: {info['processor'] or info['platform']} | {info['devices']}")
@@ -624,6 +628,7 @@ def main(argv=None) -> int:
         "machine": info,
         "peaks": peaks,
         "config": {
+            "estimator": config.estimator,
             "num_keypoints": config.num_keypoints,
             "num_hypotheses": config.num_hypotheses,
             "substeps": config.substeps,
