@@ -18,7 +18,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "geometry"))
 import _ransac_reference  # noqa: E402
 
 B = 8
-CONFIG = EngineConfig(num_keypoints=40, num_hypotheses=32, ident_steps=24, servo_steps=30)
+# The RANSAC-KU estimator: the part the fast engine rewrote (and the one the reference RANSAC
+# below replaces). The reprojection fit's accept/reject steps would turn float rounding between
+# the two RANSACs into different, equally valid iterates.
+CONFIG = EngineConfig(
+    num_keypoints=40, num_hypotheses=32, ident_steps=24, servo_steps=30, estimator="ku"
+)
 NOISE = dict(pixel_sigma_px=0.5, depth_sigma_rel=0.004, outlier_rate=0.1, dropout_rate=0.05)
 
 
