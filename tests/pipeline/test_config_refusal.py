@@ -124,7 +124,7 @@ APP_BUILD_REFUSALS = [
     ("estimator.threshold_m=-0.02", r"threshold_m must be positive"),
     ("estimator.num_hypotheses=0", r"num_hypotheses must be >= 1"),
     ("estimator.depth_sigma_rel=-0.02", r"depth_sigma_rel must be >= 0"),
-    ("estimator.pixel_sigma_px=-0.5", r"pixel_sigma_px must be >= 0"),
+    ("estimator.pixel_sigma_px=-0.5", r"pixel_sigma_px must be > 0"),
     ("estimator.max_refine_deg=-1.5", r"max_refine_deg must be >= 0"),
     ("depth.window=4", r"depth window must be a positive odd number"),
     ("depth.method=cubic", r"depth method must be one of"),
@@ -179,9 +179,14 @@ def test_app_build_refuses_impossible_values(app, override, message):
     "group_file, key, value, message",
     [
         ("controller/paper.yaml", "kpp", "0.2", r"Key 'kpp' not in 'ControllerConf'"),
-        ("world/tshape.yaml", "dt_s", "fast", r"Value 'fast' of type 'str' could not be converted"),
+        (
+            "world/tshape_oakd.yaml",
+            "dt_s",
+            "fast",
+            r"Value 'fast' of type 'str' could not be converted",
+        ),
         ("controller/paper.yaml", "kd", "-0.3", r"gains must be non-negative"),
-        ("world/tshape.yaml", "dt_s", ".nan", r"world\.dt_s=nan: must be a finite number"),
+        ("world/tshape_oakd.yaml", "dt_s", ".nan", r"world\.dt_s=nan: must be a finite number"),
     ],
 )
 def test_app_refuses_bad_values_in_config_files(tmp_path, group_file, key, value, message):
