@@ -43,7 +43,11 @@ def test_record_identify_servo_on_the_twin(tmp_path):
     r = result(tmp_path, "rec")
     rec = Path(r["recording"])
     m = manifest(rec)
-    assert m["complete"] and m["num_frames"] == 9 and m["meta"]["kind"] == "translation"
+    # I_0 from the K still frames (all recorded), then one frame a command
+    k_still = m["meta"]["still_frames"]
+    assert k_still == 30
+    assert m["complete"] and m["num_frames"] == 9 + k_still - 1
+    assert m["meta"]["kind"] == "translation"
     cmds = commands(rec)
     assert [c["kind"] for c in cmds] == ["apply"] * 8 + ["stop"]
     assert r["sim_travel_m"] == pytest.approx(8 * 0.1 * 0.3 * 0.97, rel=0.05)
@@ -123,7 +127,9 @@ def test_workspace_and_duration_limits(tmp_path):
     assert p.returncode == 3
     r = result(tmp_path, "dur")
     assert "duration" in r["reason"]
-    assert 10 <= manifest(tmp_path / "dur" / "recording")["num_frames"] <= 13
+    m = manifest(tmp_path / "dur" / "recording")
+    # the K still frames before the excitation are recorded too (I_0 is their mean)
+    assert 10 <= m["num_frames"] - (m["meta"]["still_frames"] - 1) <= 13
 
 
 def test_velocity_caps_clip_the_commands(tmp_path):
