@@ -237,7 +237,9 @@ class WorldKernels:
                 prev = Pose(jnp.where(ok, pose.R, prev.R), jnp.where(ok, pose.t, prev.t))
                 return (state, obs_state, k, prev, prev_ok | ok), (pose.R, pose.t, ok, inl, s)
 
-            init = (ref.state, ref.obs_state, ref.k_loop, eye, jnp.zeros((), bool))
+            # every pass replays the same frames: the loop key is reused on purpose
+            k_loop = jax.random.clone(ref.k_loop)
+            init = (ref.state, ref.obs_state, k_loop, eye, jnp.zeros((), bool))
             return jax.lax.scan(body, init, u_seq)[1]
 
         for _ in range(cfg.reference_passes):
