@@ -133,14 +133,15 @@ def test_gains_are_traced_and_matter(engine, keys, low_run):
     assert not np.any(m["converged"])
 
 
-def test_rollouts_are_key_reuse_clean(engine, keys):
+def test_rollouts_are_key_reuse_clean(engine):
+    keys = jax.random.split(jax.random.key(4), 4)  # fresh: the module's keys were used above
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,)), make_params(**LOW))
     # ... and the default engine (the reprojection estimator, the reference re-measured
     # through the poses: its passes replay the same loop key through jax.random.clone)
     default = make_engine(dataclasses.replace(CONFIG, estimator="reprojection"), devices=1)
     with jax.debug_key_reuse(True):
-        jax.make_jaxpr(jax.vmap(engine.kernels.run))(keys[:4], params)
-        jax.make_jaxpr(jax.vmap(default.kernels.run))(keys[:4], params)
+        jax.make_jaxpr(jax.vmap(engine.kernels.run))(keys, params)
+        jax.make_jaxpr(jax.vmap(default.kernels.run))(jax.random.clone(keys), params)
 
         # The check is live: a kernel that reuses a key is caught.
         def reuse(k):
