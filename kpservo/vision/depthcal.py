@@ -231,6 +231,15 @@ def _frame_planes(
     return out
 
 
+def _check_corr_range(name: str, ell: float, R: int) -> None:
+    """A correlation length must lie within what lags up to R px resolve."""
+    if not 0.5 <= ell <= R / 2.0:
+        raise DepthCalError(
+            f"{name} = {ell:.3g} px lies outside what lags up to {R} px resolve "
+            f"(0.5 to {R / 2:g} px); raise max_lag_px (and tile_px) for a wider correlation"
+        )
+
+
 def fit_depth_noise(
     depths: np.ndarray,
     intrinsics: Intrinsics,
@@ -479,13 +488,7 @@ def fit_depth_noise(
             "camera and plane still (a tripod, nobody touching either), let the camera warm "
             "up, or allow slow drift (remove_frame_planes / --allow-drift)"
         )
-    for name in ("corr_jitter_px",):
-        ell = full[name]
-        if not 0.5 <= ell <= R / 2.0:
-            raise DepthCalError(
-                f"{name} = {ell:.3g} px lies outside what lags up to {R} px resolve "
-                f"(0.5 to {R / 2:g} px); raise max_lag_px (and tile_px) for a wider correlation"
-            )
+    _check_corr_range("corr_jitter_px", full["corr_jitter_px"], R)
     # Structure far wider than the noise's correlation is the surface, not the camera's noise:
     # a Gaussian-smoothed field of length ℓ keeps ℓ²/(ℓ² + L²) of its variance under a blur of
     # L = smooth_corr ℓ (10 % at 3ℓ); a wave or a bend keeps most of its own.
@@ -505,13 +508,7 @@ def fit_depth_noise(
             "surfaces, or a warped depth map; the stereo model has no such term): use one "
             "flat, rigid target"
         )
-    for name in ("corr_px",):
-        ell = full[name]
-        if not 0.5 <= ell <= R / 2.0:
-            raise DepthCalError(
-                f"{name} = {ell:.3g} px lies outside what lags up to {R} px resolve "
-                f"(0.5 to {R / 2:g} px); raise max_lag_px (and tile_px) for a wider correlation"
-            )
+    _check_corr_range("corr_px", full["corr_px"], R)
     say("fit", 5, 5)
     jack = [estimate(t, full) for t in range(T)] if T >= 4 else []
     keys = ["sigma_d_px", "static_fraction", "sigma_static_px", "sigma_jitter_px", "corr_px",
