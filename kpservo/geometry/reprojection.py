@@ -245,8 +245,8 @@ class ReprojectionEstimate:
         ku_pose: the RANSAC-KU pose (the 3-D fit), for comparison.
         ku_ok: () bool, RANSAC-KU's own verdict.
         start: () int32, the start that won the first fit (0 = RANSAC-KU, 1 = ``prev``).
-        ok: () bool, at least ``min_inliers`` inliers that are not (nearly) collinear, and
-            everything finite.
+        ok: () bool, at least ``min_inliers`` inliers that are not (nearly) collinear,
+            everything finite, and (``require_depth``) RANSAC-KU ok.
     """
 
     pose: Pose
@@ -277,6 +277,7 @@ def estimate_pose_reprojection(
     noise: ReprojectionNoise | None = None,
     iterations: int = 8,
     inlier_px: float | jnp.ndarray = 3.0,
+    require_depth: bool = True,
 ) -> ReprojectionEstimate:
     """Pose of the current frame from reference 3D points and current keypoints.
 
@@ -303,6 +304,10 @@ def estimate_pose_reprojection(
         noise: the fit's noise model (``ReprojectionNoise.default()``).
         iterations: Levenberg–Marquardt steps of each fit (static).
         inlier_px: reprojection residual below which a correspondence is an inlier, pixels.
+        require_depth: ``ok`` also needs RANSAC-KU's verdict (a depth consensus). With False,
+            a pixel-only fit started from ``prev`` counts when no depth is left; the loops keep
+            True, so that a frame without depth holds the robot rather than steering it on a
+            planar PnP that only its start pins down.
 
     Returns:
         ReprojectionEstimate; finite on every input.
@@ -391,6 +396,8 @@ def estimate_pose_reprojection(
     lam = jnp.linalg.eigvalsh(D.T @ D / jnp.maximum(jnp.sum(wi), 1.0))  # ascending
     spread = (lam[1] > 1e-4 * lam[2]) & (lam[2] > 1e-12)
     ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4)) & spread
+    if require_depth:
+        ok = ok & ku.ok
     R = jnp.where(ok, r2.pose.R, jnp.eye(3, dtype=dtype))
     t = jnp.where(ok, r2.pose.t, jnp.zeros(3, dtype))
     inl = inl & ok

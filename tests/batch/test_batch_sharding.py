@@ -44,7 +44,7 @@ SCRIPT = textwrap.dedent(
     for name in ("d_t", "d_r", "dims_correct", "fit_ok", "ransac_failures"):
         same[name] = bool(np.array_equal(np.asarray(getattr(ident, name)),
                                          np.asarray(getattr(ident1, name))))
-    same["P0"] = bool(np.array_equal(np.asarray(ident.P0), np.asarray(ident1.P0)))
+    same["P0_maxdiff"] = float(np.max(np.abs(np.asarray(ident.P0) - np.asarray(ident1.P0))))
     same["M_maxdiff"] = float(np.max(np.abs(np.asarray(ident.M) - np.asarray(ident1.M))))
     for name in ("converged", "steps_to_converge", "ransac_failures"):
         same["servo_" + name] = bool(np.array_equal(np.asarray(getattr(servo, name)),

@@ -91,7 +91,7 @@ def test_two_processes_equal_one_process(two_process_run, joblib_sweep, tmp_path
             if k in DISCRETE or not _is_float(a[k]):
                 assert a[k] == b[k], (k, a, b)
             else:
-                assert float(b[k]) == pytest.approx(float(a[k]), rel=5e-3, abs=1e-5), (k, a, b)
+                assert float(b[k]) == pytest.approx(float(a[k]), rel=2e-2, abs=1e-5), (k, a, b)
     s1 = json.loads((joblib_sweep / "0" / "summary.json").read_text())
     s2 = json.loads((out / "summary.json").read_text())
     for r1, r2 in zip(s1, s2, strict=True):

@@ -189,12 +189,16 @@ def test_estimator_uses_points_without_depth_and_the_previous_pose():
     res = _estimate(P, uv, z, np.ones(len(P), bool))
     assert bool(res.ok) and int(res.num_inliers) == len(P)  # pixels alone count as inliers
     assert _rot_err_deg(res.pose.R, R) < 0.02
-    # no depth at all: RANSAC-KU fails, the previous pose starts the pixel fit
+    # no depth at all: RANSAC-KU fails, the previous pose starts the pixel fit, which counts
+    # only where asked (by default a frame without depth is not a trusted pose)
     R_prev = Rotation.from_rotvec([0.01, 0.0, -0.01]).as_matrix() @ R
     prev = Pose(jnp.asarray(R_prev, jnp.float32), jnp.asarray(t + 0.003, jnp.float32))
-    res2 = _estimate(P, uv, np.zeros(len(P)), np.ones(len(P), bool), prev, True)
+    res2 = _estimate(P, uv, np.zeros(len(P)), np.ones(len(P), bool), prev, True,
+                     require_depth=False)  # fmt: skip
     assert not bool(res2.ku_ok) and bool(res2.ok)
     assert _rot_err_deg(res2.pose.R, R) < 0.05
+    held = _estimate(P, uv, np.zeros(len(P)), np.ones(len(P), bool), prev, True)
+    assert not bool(held.ok) and int(held.num_inliers) == 0
     res3 = _estimate(P, uv, np.zeros(len(P)), np.ones(len(P), bool))  # ... and without it
     assert np.all(np.isfinite(np.asarray(res3.pose.R)))
 
