@@ -9,7 +9,6 @@ pixel centres at integers. Depth is float32 metres; 0 or NaN means no reading.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 import cv2
 import numpy as np
@@ -112,14 +111,19 @@ def sample_depth(
     # Pixel (i, j) covers [j - 0.5, j + 0.5) x [i - 0.5, i + 0.5): inside the image means
     # -0.5 <= u < W - 0.5.
     ok &= (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-    d64 = depth.astype(np.float64, copy=False)
-    good = valid_depth(d64, min_depth, max_depth)
+
+    # Only the pixels the keypoints read are gathered, converted and tested: converting and
+    # testing the whole (H, W) image first cost ~1 ms at 640×400 for 300 keypoints.
+    def at(i, j):
+        """Depth (float64) and usability at integer pixels (i, j) of any (same) shape."""
+        d = depth[i, j].astype(np.float64)
+        return d, valid_depth(d, min_depth, max_depth)
 
     if method == "nearest":
         j = np.clip(np.floor(u + 0.5).astype(np.int64), 0, w - 1)
         i = np.clip(np.floor(v + 0.5).astype(np.int64), 0, h - 1)
-        ok &= good[i, j]
-        z = d64[i, j]
+        z, g = at(i, j)
+        ok &= g
     elif method == "bilinear":
         uc = np.clip(u, 0.0, w - 1.0)
         vc = np.clip(v, 0.0, h - 1.0)
@@ -129,8 +133,7 @@ def sample_depth(
         i1 = np.minimum(i0 + 1, h - 1)
         a = np.clip(uc - j0, 0.0, 1.0)
         b = np.clip(vc - i0, 0.0, 1.0)
-        corners = np.stack([d64[i0, j0], d64[i0, j1], d64[i1, j0], d64[i1, j1]], axis=1)
-        cgood = np.stack([good[i0, j0], good[i0, j1], good[i1, j0], good[i1, j1]], axis=1)
+        corners, cgood = at(np.stack([i0, i0, i1, i1], axis=1), np.stack([j0, j1, j0, j1], axis=1))
         ok &= np.all(cgood, axis=1)
         corners = np.where(cgood, corners, 0.0)
         wts = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b], axis=1)
@@ -146,18 +149,22 @@ def sample_depth(
         ii = ic[:, None, None] + off[None, :, None]  # (N, win, 1)
         jj = jc[:, None, None] + off[None, None, :]  # (N, 1, win)
         inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
-        patch = d64[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)].reshape(n, -1)
-        pgood = (good[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)] & inside).reshape(n, -1)
-        frac = pgood.mean(axis=1)
-        ok &= frac >= min_valid_fraction
-        ok &= pgood.any(axis=1)
-        masked = np.where(pgood, patch, np.nan)
-        # All-NaN rows (no valid reading in the window) are already invalid: silence NumPy.
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            z = np.nanmedian(masked, axis=1)
-            if edge_threshold is not None:
-                spread = np.nanmax(masked, axis=1) - np.nanmin(masked, axis=1)
+        patch, pgood = at(np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1))
+        patch, pgood = patch.reshape(n, -1), (pgood & inside).reshape(n, -1)
+        count = pgood.sum(axis=1)
+        ok &= count / pgood.shape[1] >= min_valid_fraction
+        ok &= count > 0
+        # The median of each row's valid readings, as np.nanmedian computes it (the middle
+        # one, or the mean of the middle two) but ~10× faster: unusable readings sort last.
+        srt = np.sort(np.where(pgood, patch, np.inf), axis=1)
+        rows = np.arange(n)
+        lo = srt[rows, np.maximum(count - 1, 0) // 2]
+        hi = srt[rows, count // 2]
+        z = np.where(count > 0, (lo + hi) / 2, np.nan)
+        if edge_threshold is not None:
+            top = srt[rows, np.maximum(count - 1, 0)]
+            with np.errstate(invalid="ignore"):  # inf − inf on rows without a reading
+                spread = np.where(count > 0, top - srt[:, 0], np.nan)
                 ok &= spread <= edge_threshold * z
         z = np.where(ok, z, 0.0)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -54,6 +56,86 @@ def test_median_ignores_missing_and_matches_numpy():
         good = np.isfinite(patch) & (patch > 0)
         assert ok[k]
         assert z[k] == pytest.approx(np.median(patch[good]), rel=1e-6)
+
+
+def _sample_depth_whole_image(depth, uv, method, window, min_depth, max_depth, edge, frac_min):
+    """The sampler as it was written first (whole-image conversion, np.nanmedian): the
+    reference that the keypoint-only gather must reproduce bit for bit."""
+    h, w = depth.shape
+    n = uv.shape[0]
+    ok = np.all(np.isfinite(uv), axis=1)
+    u = np.where(ok, uv[:, 0], -1e9)
+    v = np.where(ok, uv[:, 1], -1e9)
+    ok &= (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    d64 = depth.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(d64) & (d64 > max(min_depth, 0.0)) & (d64 <= max_depth)
+    if method == "nearest":
+        j = np.clip(np.floor(u + 0.5).astype(np.int64), 0, w - 1)
+        i = np.clip(np.floor(v + 0.5).astype(np.int64), 0, h - 1)
+        ok &= good[i, j]
+        z = d64[i, j]
+    elif method == "bilinear":
+        uc, vc = np.clip(u, 0.0, w - 1.0), np.clip(v, 0.0, h - 1.0)
+        j0 = np.clip(np.floor(uc).astype(np.int64), 0, w - 2)
+        i0 = np.clip(np.floor(vc).astype(np.int64), 0, h - 2)
+        j1, i1 = j0 + 1, i0 + 1
+        a, b = np.clip(uc - j0, 0.0, 1.0), np.clip(vc - i0, 0.0, 1.0)
+        corners = np.stack([d64[i0, j0], d64[i0, j1], d64[i1, j0], d64[i1, j1]], axis=1)
+        cgood = np.stack([good[i0, j0], good[i0, j1], good[i1, j0], good[i1, j1]], axis=1)
+        ok &= np.all(cgood, axis=1)
+        corners = np.where(cgood, corners, 0.0)
+        wts = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b], axis=1)
+        z = np.sum(wts * corners, axis=1)
+        if edge is not None:
+            ok &= corners.max(axis=1) - corners.min(axis=1) <= edge * z
+    else:
+        r = window // 2
+        jc = np.clip(np.floor(u + 0.5).astype(np.int64), 0, w - 1)
+        ic = np.clip(np.floor(v + 0.5).astype(np.int64), 0, h - 1)
+        off = np.arange(-r, r + 1)
+        ii, jj = ic[:, None, None] + off[None, :, None], jc[:, None, None] + off[None, None, :]
+        inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
+        ii, jj = np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)
+        patch = d64[ii, jj].reshape(n, -1)
+        pgood = (good[ii, jj] & inside).reshape(n, -1)
+        ok &= (pgood.mean(axis=1) >= frac_min) & pgood.any(axis=1)
+        masked = np.where(pgood, patch, np.nan)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            z = np.nanmedian(masked, axis=1)
+            if edge is not None:
+                ok &= np.nanmax(masked, axis=1) - np.nanmin(masked, axis=1) <= edge * z
+        z = np.where(ok, z, 0.0)
+    ok &= np.isfinite(z) & (z > 0)
+    out = np.zeros(n, np.float32)
+    out[ok] = z[ok]
+    return out, ok
+
+
+@pytest.mark.parametrize("method", ["nearest", "bilinear", "median"])
+@pytest.mark.parametrize("edge", [None, 0.05])
+def test_keypoint_gather_reproduces_the_whole_image_sampler(method, edge):
+    """Holes, NaN, inf, negative and out-of-range readings, a depth step, points on and off
+    the border: the same depths and the same verdicts, exactly."""
+    rng = np.random.default_rng(7)
+    d = _plane_depth()
+    d[:, 80:] += 0.5  # a depth edge
+    bad = rng.random(d.shape)
+    d[bad < 0.15] = 0.0
+    d[(bad >= 0.15) & (bad < 0.18)] = np.nan
+    d[(bad >= 0.18) & (bad < 0.19)] = np.inf
+    d[(bad >= 0.19) & (bad < 0.2)] = -1.0
+    uv = rng.uniform([-3, -3], [163, 123], size=(500, 2))
+    uv[:5] = np.nan
+    for window in (3, 5) if method == "median" else (5,):
+        for frac in (0.3, 0.6):
+            kw = dict(min_depth=0.9, max_depth=1.9, edge_threshold=edge)
+            z, ok = sample_depth(d, uv, method=method, window=window, min_valid_fraction=frac, **kw)
+            z_ref, ok_ref = _sample_depth_whole_image(d, uv, method, window, 0.9, 1.9, edge, frac)
+            np.testing.assert_array_equal(ok, ok_ref)
+            np.testing.assert_array_equal(z, z_ref)
+            assert 0 < ok.sum() < len(ok)  # the scene exercises both verdicts
 
 
 def test_invalid_readings_and_positions():
