@@ -87,6 +87,14 @@ class PoseEstimatorConfig:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
 
 
+# The real-time loop's settings (``scripts/bench_realtime.py``): the same estimator with 64
+# hypotheses and 4 Levenberg–Marquardt steps a fit. On tracked keypoints both starts (the KU
+# pose and the last frame's) are already within the basin, so LM has converged after 2–3 steps
+# and the extra hypotheses find no better consensus: the twin's turn gives the default's
+# rotation error (bench_realtime.py's rows), at about half the estimator's time.
+REALTIME_ESTIMATOR = PoseEstimatorConfig(num_hypotheses=64, refine_iterations=4)
+
+
 @dataclasses.dataclass(frozen=True)
 class PoseEstimate:
     """NumPy view of one frame's estimate.
@@ -122,7 +130,8 @@ def _pad(x: np.ndarray, size: int, fill: float = 0.0) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _estimate(key, P0, P, valid, intr, cfg: PoseEstimatorConfig):
+def _estimate(base_key, call, P0, P, valid, intr, cfg: PoseEstimatorConfig):
+    key = jax.random.fold_in(base_key, call)
     res = ransac_kabsch(
         key,
         P0,
@@ -167,7 +176,9 @@ def _estimate(key, P0, P, valid, intr, cfg: PoseEstimatorConfig):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _estimate_reprojection(key, P0, uv, z, valid, intr, prev_R, prev_t, prev_ok, cfg):
+def _estimate_reprojection(base_key, call, P0, uv, z, valid, intr, prev_R, prev_t, prev_ok, cfg):
+    # The call's key is folded in here, not on the host: one dispatch per frame, not two.
+    key = jax.random.fold_in(base_key, call)
     res = estimate_pose_reprojection(
         key, P0, uv, z, valid, intr[:4], Pose(prev_R, prev_t), prev_ok,
         num_hypotheses=cfg.num_hypotheses, threshold=cfg.threshold_m,
@@ -229,15 +240,16 @@ class PoseEstimator:
         ok0 = np.all(np.isfinite(P0), 1)
         valid = valid & np.all(np.isfinite(P), 1) & ok0
         size = bucket_size(n)
-        key = jax.random.fold_in(self._key, self._calls)
+        call = np.uint32(self._calls)  # the key of call k is fold_in(seed, k), folded in jit
         self._calls += 1
         if self.cfg.refine != "reprojection":
             P0p = _pad(np.where(valid[:, None], P0, 0.0), size)
             Pp = _pad(np.where(valid[:, None], P, 0.0), size)
             vp = _pad(valid, size, False)
-            pose, inl, nin, rms, ok = _estimate(key, P0p, Pp, vp, self.intr, self.cfg)
+            out = _estimate(self._key, call, P0p, Pp, vp, self.intr, self.cfg)
+            pose, inl, nin, rms, ok = jax.device_get(out)  # one transfer for all outputs
             R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
-            return PoseEstimate(R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok))
+            return PoseEstimate(R, t, inl[:n], int(nin), float(rms), bool(ok))
         if uv is None:
             fx, fy, cx, cy = (float(x) for x in np.asarray(self.intr)[:4])
             Ps = np.where(valid[:, None], P, np.float32([0.0, 0.0, 1.0]))
@@ -251,19 +263,20 @@ class PoseEstimator:
         prev = self._prev if prev is None else prev
         prev_ok = prev is not None
         pR, pt = prev if prev_ok else (np.eye(3), np.zeros(3))
+        # NumPy arguments go to the compiled function as they are (no eager jnp.asarray
+        # dispatches), and the outputs come back in one device_get: on a CPU each eager op or
+        # separate transfer costs tens of µs, ~1 ms a frame in all before this.
         out = _estimate_reprojection(
-            key, _pad(np.where(seen[:, None], P0, 0.0), size),
+            self._key, call, _pad(np.where(seen[:, None], P0, 0.0), size),
             _pad(np.where(seen[:, None], uv, 0.0), size), _pad(z, size), _pad(seen, size, False),
-            self.intr, jnp.asarray(pR, jnp.float32), jnp.asarray(pt, jnp.float32),
-            jnp.asarray(prev_ok), self.cfg,
+            self.intr, np.asarray(pR, np.float32), np.asarray(pt, np.float32),
+            np.bool_(prev_ok), self.cfg,
         )  # fmt: skip
-        pose, inl, nin, rms, ok, rms_px = out
+        pose, inl, nin, rms, ok, rms_px = jax.device_get(out)
         R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
         if bool(ok):
             self._prev = (R, t)
-        return PoseEstimate(
-            R, t, np.asarray(inl)[:n], int(nin), float(rms), bool(ok), float(rms_px)
-        )
+        return PoseEstimate(R, t, inl[:n], int(nin), float(rms), bool(ok), float(rms_px))
 
     def batch(
         self,
