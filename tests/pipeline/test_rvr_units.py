@@ -190,3 +190,33 @@ def test_safe_actuator_with_the_twin_workspace():
                 act.apply(np.array([0.5, 0.0]), 0.1)
         assert time.perf_counter() - t0 < 30
         assert not twin.in_view(4) and twin.pose_2d[0] < 0.4 + 0.05 * 50
+
+
+def test_scalar_pd_and_config_of_are_the_jax_core_on_numpy():
+    """The servo's per-step control (NumPy in, one device_get out) gives the jitted core's
+    values: config_of = ConfigSpace.to_config, _ScalarPD = pd_step on the slot, step by step
+    (derivative state included)."""
+    import jax.numpy as jnp
+
+    from kpservo.control.pd import pd_step
+    from kpservo.identify import discover_config_space
+    from kpservo.pipeline.rvr.axis import AxisServoConfig, _ScalarPD, config_of
+
+    th = np.linspace(0.0, 1.2, 20)
+    R = Rotation.from_rotvec(np.outer(th, [0.0, 0.0, 1.0])).as_matrix().astype(np.float32)
+    t = np.stack([0.01 * th, -0.02 * th, np.zeros_like(th)], 1).astype(np.float32)
+    space = discover_config_space(jnp.asarray(R), jnp.asarray(t))
+    for k in (0, 7, 19):
+        np.testing.assert_allclose(
+            config_of(space, R[k].astype(np.float64), t[k]),
+            np.asarray(space.to_config(jnp.asarray(R[k]), jnp.asarray(t[k]))),
+            atol=1e-6,
+        )
+    pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
+    params, state = pd.params, pd.state
+    for s in (0.0, 0.1, 0.25, 0.3):
+        u, info = pd(s, 1.0)
+        q = jnp.zeros(6).at[pd.slot].set(s)
+        u6, state, ref = pd_step(params, state, q, jnp.zeros(6).at[pd.slot].set(1.0))
+        assert u[pd.col] == pytest.approx(float(u6[pd.slot]), rel=1e-6)
+        assert bool(info.done) == bool(ref.done) and isinstance(info.error, np.ndarray)

@@ -110,7 +110,10 @@ class _ScalarPD:
         q = np.zeros(6, np.float32)
         g = np.zeros(6, np.float32)
         q[self.slot], g[self.slot] = s, s_goal
-        u6, self.state, info = self._step(self.params, self.state, jnp.asarray(q), jnp.asarray(g))
+        # NumPy in, one device_get out: eager jnp.asarray calls, an eager index into u6 and a
+        # transfer per field read cost ~0.5 ms a step on a CPU, ~20× the compiled step.
+        u6, self.state, info = self._step(self.params, self.state, q, g)
+        u6, info = jax.device_get((u6, info))
         u = np.zeros(2)
         v = float(u6[self.slot])
         u[self.col] = v if np.isfinite(v) else 0.0  # never send NaN to an actuator
@@ -121,14 +124,19 @@ def scalar_config(ident: Identification, axis: AxisModel, est: PoseEstimate) -> 
     """The scalar configuration s of a pose (m or rad, rotation in (−π, π]), signed so that a
     positive command increases it: s = sign(gain) · q[slot] (forward / counter-clockwise, as
     the RVR's v and ω), whatever sign the PCA gave the axis. s = 0 at I_0."""
-    q = np.asarray(
-        _to_config(ident.space, jnp.asarray(est.R, jnp.float32), jnp.asarray(est.t, jnp.float32))
-    )
+    q = config_of(ident.space, est.R, est.t)
     return float(np.sign(axis.gain) * q[axis.slot])
 
 
 # One compiled call instead of ~20 eagerly dispatched ops (~ms on a CPU) per control step.
 _to_config = jax.jit(lambda space, R, t: space.to_config(R, t))
+
+
+def config_of(space, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``space.to_config(R, t)`` for one pose, NumPy in and out: R (3, 3), t (3,) metres ->
+    q (6,) float32. The NumPy arguments go to the compiled call as they are (an eager
+    ``jnp.asarray`` each costs as much as the call)."""
+    return np.asarray(_to_config(space, np.asarray(R, np.float32), np.asarray(t, np.float32)))
 
 
 def innovation_gate(cfg: AxisServoConfig) -> InnovationGate | None:
