@@ -95,3 +95,24 @@ def test_protocol_and_errors(tex):
 
 def test_seed_points_on_flat_image_is_empty():
     assert seed_points(np.full((50, 60, 3), 7, np.uint8)).shape == (0, 2)
+
+
+def test_anchored_predictor_subset_keeps_the_tracks(seq):
+    """AnchoredLKTracker(predict_points=m): the frame-to-frame pass on m of the points only,
+    the homography predicting the rest. The anchoring pass still measures every point, so the
+    tracks stay on the truth as closely as with the full pass (within 0.05 px median) and
+    about as many survive; with m ≥ the point count it is the full pass, bit for bit."""
+    frames, As, uv0 = seq
+    gt = np.stack([apply(A, uv0) for A in As])
+    full = make_tracker("lk_anchored").track(frames, uv0)
+    same = make_tracker("lk_anchored", predict_points=len(uv0)).track(frames, uv0)
+    np.testing.assert_array_equal(same.uv, full.uv)
+    np.testing.assert_array_equal(same.visible, full.visible)
+    sub = make_tracker("lk_anchored", predict_points=32).track(frames, uv0)
+    for tr in (full, sub):
+        assert tr.visible[-1].mean() >= 0.9
+    e_full = np.median(np.linalg.norm(full.uv - gt, axis=2)[full.visible])
+    e_sub = np.median(np.linalg.norm(sub.uv - gt, axis=2)[sub.visible])
+    assert e_sub <= e_full + 0.05, (e_sub, e_full)
+    with pytest.raises(ValueError, match="predict_points"):
+        make_tracker("lk_anchored", predict_points=3)

@@ -45,6 +45,10 @@ class AnchoredLKTracker:
         roi_margin_px: both LK passes run on crops around the points grown by this margin
             (the frame-to-frame motion must stay below it); the warp is computed only there.
             Cuts the per-step cost ~4× at 640×400 for a body a fifth of the image wide.
+        predict_points: the frame-to-frame pass (forward and backward, ~80 % of a step's
+            time) tracks at most this many of the live points, evenly spread over their order;
+            the homography it gives predicts the others for the anchoring pass, which measures
+            every point as before. None = all points (the default).
     """
 
     name = "lk_anchored"
@@ -58,7 +62,11 @@ class AnchoredLKTracker:
         anchor_max_move_px: float = 3.0,
         ransac_px: float = 2.0,
         roi_margin_px: int = 48,
+        predict_points: int | None = None,
     ) -> None:
+        if predict_points is not None and predict_points < 8:
+            raise ValueError(f"predict_points must be >= 8 or None, got {predict_points}")
+        self.predict_points = predict_points
         self.roi_margin = int(roi_margin_px)
         self.win = int(win_size)
         self.max_level = int(max_level)
@@ -84,6 +92,11 @@ class AnchoredLKTracker:
         """prev → cur with a forward–backward check (Kalal et al., ICPR 2010)."""
         uv, vis = self._uv.copy(), self._vis.copy()
         alive = np.flatnonzero(vis)
+        m = self.predict_points
+        if m is not None and alive.size > m:
+            alive = alive[np.linspace(0, alive.size - 1, m).round().astype(int)]
+            vis[:] = False
+            vis[alive] = True
         if alive.size:
             x0, y0, x1, y1 = _roi(uv[alive], cur.shape, self.roi_margin)
             off = np.array([x0, y0], np.float32)
