@@ -4,23 +4,35 @@
                                      [--out results/bench_realtime.json]
 
 Frames: 640×400 RGB-D of the MuJoCo twin turning in place (rendered once, before timing: the
-rendering is the camera's job, not the loop's). One step is what AxisServo does per frame
-after acquisition: track the keypoints into the new frame (pyramidal LK + forward–backward),
-sample depth (5×5 median) and back-project, the pose estimator against the reference points
-(the pipeline's: RANSAC-KU, then the reprojection fit started from the KU and the last pose),
-map the pose to the configuration (jitted ``to_config``), one PD step (jitted ``pd_step``).
+rendering is the camera's job, not the loop's). The reference 3-D points are
+what the pipeline's are: I_0's depth averaged over the identification's still frames
+(``IdentificationConfig.still_frames`` captures of the body at rest, ``average_still_frames``).
+A single noisy frame instead tilts the reprojection fit, which takes the reference as exact:
+1.41° against KU's 0.91° here, where with the averaged reference the fit is the better one.
+
+One step is what AxisServo does per frame after acquisition: track the keypoints into the new
+frame (anchored pyramidal LK + forward–backward), sample depth (5×5 median) and back-project,
+the pose estimator against the reference points (the pipeline's: RANSAC-KU, then the
+reprojection fit started from the KU and the last pose), map the pose to the configuration
+(``config_of``: the jitted ``to_config``), one PD step (``_ScalarPD``: the jitted ``pd_step``).
 
 Rows (same frames, same keypoints, measured in this run):
-  jax         the loop as shipped: the JAX PoseEstimator (--refine, --hypotheses, jitted)
-  numpy       baseline: the same step with a vectorised NumPy RANSAC-Kabsch (256 hypotheses)
-  cv2_affine  baseline: the same step with cv2.estimateAffine3D (RANSAC; affine, not rigid)
+  jax          the loop as shipped: the JAX PoseEstimator with the real-time settings
+               (``REALTIME_ESTIMATOR``; --hypotheses, --refine-iterations override them)
+  jax_default  the same with the estimator's defaults (``PoseEstimatorConfig()``): the
+               accuracy the real-time settings must keep
+  numpy        baseline: the same step with a vectorised NumPy RANSAC-Kabsch (256 hypotheses)
+  cv2_affine   baseline: the same step with cv2.estimateAffine3D (RANSAC; affine, not rigid)
 Each row: warm-up pass, then the median (and p90) over repeats × frames of the step time; the
-ratio is baseline / jax. Runs unchanged on a CUDA GPU if JAX sees one (LK stays on the CPU).
+ratio is baseline / jax. The breakdown times the jax row's parts in one more pass. The load
+average is printed before and after (another process on these 2 cores shows in every figure).
+Runs unchanged on a CUDA GPU if JAX sees one (LK stays on the CPU).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -37,20 +49,31 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kpservo.identify import discover_config_space  # noqa: E402
-from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig  # noqa: E402
-from kpservo.pipeline.identification import grid_seeds  # noqa: E402
-from kpservo.pipeline.rvr.axis import AxisServoConfig, _ScalarPD, _to_config  # noqa: E402
+from kpservo.pipeline.estimate import (  # noqa: E402
+    REALTIME_ESTIMATOR,
+    PoseEstimator,
+    PoseEstimatorConfig,
+)
+from kpservo.pipeline.identification import (  # noqa: E402
+    IdentificationConfig,
+    average_still_frames,
+    grid_seeds,
+)
+from kpservo.pipeline.rvr.axis import AxisServoConfig, _ScalarPD, config_of  # noqa: E402
 from kpservo.sim.rvr import RVRTwin, RVRTwinConfig  # noqa: E402
 from kpservo.vision.camera import frame_points  # noqa: E402
 from kpservo.vision.trackers import make_tracker  # noqa: E402
 
 
-def render(n_frames: int, seed: int):
-    """Twin turning in place at ~0.9 rad/s: frames, true relative poses, body mask of frame 0."""
+def render(n_frames: int, seed: int, still_frames: int):
+    """Twin turning in place at ~0.9 rad/s: frames, true relative poses, body mask of frame 0,
+    and I_0 (frame 0's colour, the mean depth of ``still_frames`` captures of the body at
+    rest, as the identification records it)."""
     with RVRTwin(RVRTwinConfig(seed=seed)) as twin:
         twin.reset(pose_2d=np.array([0.03, -0.02, 0.3]))
         T0 = twin.body_pose_cam()
-        frames, rel = [twin.capture()], [twin.relative_pose(T0, T0)]
+        still = [twin.capture() for _ in range(still_frames)]
+        frames, rel = [still[0]], [twin.relative_pose(T0, T0)]
         uv, _ = twin.project_points(twin.top_plate_corners())
         for _ in range(n_frames - 1):
             twin.apply(np.array([0.0, 0.9]), 0.1)
@@ -59,7 +82,7 @@ def render(n_frames: int, seed: int):
     mask = np.zeros(frames[0].depth.shape, np.uint8)
     cv2.fillConvexPoly(mask, np.round(uv).astype(np.int32), 1)
     mask = cv2.erode(mask, np.ones((9, 9), np.uint8)).astype(bool)
-    return frames, rel, mask
+    return frames, rel, mask, average_still_frames(still)
 
 
 def numpy_ransac_kabsch(rng, P, Q, valid, num_hypotheses=256, threshold=0.02):
@@ -107,10 +130,11 @@ def main() -> None:
     ap.add_argument("--keypoints", type=int, default=300)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--hypotheses", type=int, default=128, help="RANSAC hypotheses per frame")
+    ap.add_argument("--hypotheses", type=int, default=REALTIME_ESTIMATOR.num_hypotheses,
+                    help="RANSAC hypotheses per frame")  # fmt: skip
     ap.add_argument("--refine", default=PoseEstimatorConfig.refine,
                     help="reprojection (default) | ray | none")  # fmt: skip
-    ap.add_argument("--refine-iterations", type=int, default=PoseEstimatorConfig.refine_iterations,
+    ap.add_argument("--refine-iterations", type=int, default=REALTIME_ESTIMATOR.refine_iterations,
                     help="Gauss–Newton / Levenberg–Marquardt steps")  # fmt: skip
     ap.add_argument("--tracker", default="lk_anchored", help="lk_anchored (default) | lk")
     ap.add_argument(
@@ -118,42 +142,59 @@ def main() -> None:
         action="store_true",
         help="lk: skip the template alignment to the seed frame (drifts; faster)",
     )
+    ap.add_argument("--predict-points", type=int, default=None,
+                    help="lk_anchored: frame-to-frame pass on this many points")  # fmt: skip
+    ap.add_argument("--still-frames", type=int, default=IdentificationConfig.still_frames,
+                    help="captures averaged into I_0's depth (the reference points)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=REPO / "results" / "bench_realtime.json")
     args = ap.parse_args()
 
+    load_before = os.getloadavg()
+    print(f"load average before: {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f}")
     tkw = {"refine": False} if args.tracker == "lk" and args.no_lk_refine else {}
-    frames, rel, mask = render(args.frames, args.seed)
+    if args.predict_points is not None:
+        tkw["predict_points"] = args.predict_points
+    frames, rel, mask, I0 = render(args.frames, args.seed, args.still_frames)
     intr = frames[0].intrinsics
     # Trackable grid points on the top plate (as the identification seeds the body), thinned
     # evenly to the requested count.
     uv0 = grid_seeds(frames[0].rgb, mask, 3)
     uv0 = uv0[np.linspace(0, len(uv0) - 1, min(args.keypoints, len(uv0))).astype(int)]
-    P0, v0 = frame_points(frames[0], uv0, method="median", window=5)
+    P0, v0 = frame_points(I0, uv0, method="median", window=5)
     uv0, P0 = uv0[v0], P0[v0]
     n_kp = len(uv0)
     R_true = np.stack([np.asarray(p.R) for p in rel]).astype(np.float32)
     t_true = np.stack([np.asarray(p.t) for p in rel]).astype(np.float32)
     space = discover_config_space(jnp.asarray(R_true), jnp.asarray(t_true))
     slot = 3
-    est_cfg = PoseEstimatorConfig(
-        num_hypotheses=args.hypotheses, refine=args.refine, refine_iterations=args.refine_iterations
-    )
-    estimator = PoseEstimator(est_cfg, intr.as_array(), seed=args.seed)
+    est_cfg = dataclasses.replace(
+        REALTIME_ESTIMATOR, num_hypotheses=args.hypotheses, refine=args.refine,
+        refine_iterations=args.refine_iterations,
+    )  # fmt: skip
+    default_cfg = dataclasses.replace(PoseEstimatorConfig(), refine=args.refine)
+    estimators = [PoseEstimator(c, intr.as_array(), seed=args.seed) for c in (est_cfg, default_cfg)]
+    estimator = estimators[0]
     rng = np.random.default_rng(args.seed)
 
-    def pose_jax(P, valid, uv=None, seen=None):
-        e = estimator(P0, P, valid, uv=uv, seen=seen)
-        return e.R, e.t, e.inliers
+    def pose_with(est):
+        def solve(P, valid, uv=None, seen=None):
+            e = est(P0, P, valid, uv=uv, seen=seen)
+            return e.R, e.t, e.inliers
 
+        return solve
+
+    pose_jax = pose_with(estimator)
     solvers = {
         "jax": pose_jax,
+        "jax_default": pose_with(estimators[1]),
         "numpy": lambda P, valid, uv=None, seen=None: numpy_ransac_kabsch(rng, P0, P, valid),
         "cv2_affine": lambda P, valid, uv=None, seen=None: cv2_affine(P0, P, valid),
     }
 
     def one_pass(solve, timed: list | None, errors: list | None):
-        estimator.reset()  # each pass a fresh sequence (the estimator starts from its last pose)
+        for est in estimators:  # each pass a fresh sequence (they start from their last pose)
+            est.reset()
         tracker = make_tracker(args.tracker, **tkw)
         tracker.reset(frames[0].rgb, uv0)
         pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
@@ -163,8 +204,7 @@ def main() -> None:
             uv, vis = tracker.step(f.rgb)
             P, valid = frame_points(f, uv, method="median", window=5)
             R, t, inl = solve(P, valid & vis, uv, vis)
-            q = np.asarray(_to_config(space, jnp.asarray(R, jnp.float32),
-                                      jnp.asarray(t, jnp.float32)))  # fmt: skip
+            q = config_of(space, R, t)
             u, _ = pd(float(q[slot]), 1.0)
             dt = time.perf_counter() - t0
             if timed is not None:
@@ -192,7 +232,8 @@ def main() -> None:
     # Where the time of the shipped loop goes (one extra pass, component by component).
     tracker = make_tracker(args.tracker, **tkw)
     tracker.reset(frames[0].rgb, uv0)
-    parts = {"track_ms": [], "depth_ms": [], "ransac_ms": [], "control_ms": []}
+    estimator.reset()
+    parts = {"track_ms": [], "depth_ms": [], "estimator_ms": [], "control_ms": []}
     pd = _ScalarPD("rotation", 0.97, 0.1, AxisServoConfig())
     for k in range(1, len(frames)):
         f = frames[k]
@@ -203,10 +244,10 @@ def main() -> None:
         t2 = time.perf_counter()
         R, t, _ = pose_jax(P, valid & vis, uv, vis)
         t3 = time.perf_counter()
-        q = np.asarray(_to_config(space, jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)))
+        q = config_of(space, R, t)
         pd(float(q[slot]), 1.0)
         t4 = time.perf_counter()
-        for key, a, b in (("track_ms", t0, t1), ("depth_ms", t1, t2), ("ransac_ms", t2, t3),
+        for key, a, b in (("track_ms", t0, t1), ("depth_ms", t1, t2), ("estimator_ms", t2, t3),
                           ("control_ms", t3, t4)):  # fmt: skip
             parts[key].append(1e3 * (b - a))
     breakdown = {k: float(np.median(v)) for k, v in parts.items()}
@@ -220,8 +261,13 @@ def main() -> None:
     print("breakdown of the jax step (median ms):",
           ", ".join(f"{k[:-3]} {v:.2f}" for k, v in breakdown.items()))  # fmt: skip
     print(f"target <= 10 ms median: {'met' if base <= 10 else 'NOT met'} ({base:.2f} ms)")
+    load_after = os.getloadavg()
+    print(f"load average after: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
     out = {
-        "what": "per-step compute of the RVR real-time loop (track + depth + RANSAC-KU + control)",
+        "what": "per-step compute of the RVR real-time loop (track + depth + pose estimator + "
+        "control)",
+        "command": "python scripts/bench_realtime.py",
+        "reference": f"I_0 depth averaged over {args.still_frames} still frames",
         "keypoints": n_kp,
         "image": [intr.width, intr.height],
         "tracker": args.tracker,
@@ -239,7 +285,8 @@ def main() -> None:
             "processor": platform.processor(),
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
-            "load_avg": os.getloadavg(),
+            "load_avg_before": load_before,
+            "load_avg": load_after,
             "jax_devices": [str(d) for d in jax.devices()],
         },  # fmt: skip
     }
