@@ -397,8 +397,15 @@ def _discover(
     d_r = _rank(sv_r, rms_r, ratio_threshold, noise_floor_r)
 
     if translation_origin == "pivot":
+        # The pivot from the poses as the discovered rotation space has them: each rotation's
+        # fluctuation off the active rotation directions (per-frame tilt noise of the pose
+        # estimates) is removed as a rigid motion about the reference centroid, whose
+        # displacement is kept, so it cannot move the pivot through (R − I) p.
+        A = axes_r * (jnp.arange(3) < d_r)
+        R_hat = jax.vmap(so3.exp)(mean_r + (r - mean_r) @ A @ A.T)
+        t_hat = t + jnp.einsum("kij,j->ki", R - R_hat, c_ref)
         pivot = _solve_pivot(
-            R, t, w, c_ref, pivot_criterion, pivot_reg_rel, pivot_reg_abs, inputs=u_in
+            R_hat, t_hat, w, c_ref, pivot_criterion, pivot_reg_rel, pivot_reg_abs, inputs=u_in
         )
     else:
         pivot = jnp.zeros(3, dtype)

@@ -216,6 +216,32 @@ def test_pivot_with_inputs_is_exact_on_noise_free_mechanism():
     assert np.linalg.norm(in_plane(np.asarray(cs.pivot) - seq.c0, n)) < 1e-3
 
 
+def test_pivot_is_not_moved_by_per_frame_tilt_noise():
+    """Per-frame tilt errors of the pose estimates (1° about in-plane axes through the body's
+    centroid, what stereo depth gives) leave the pivot where it is: the pivot is solved from
+    the rotations projected onto the discovered rotation space (before the projection the
+    same sequences gave 19–27 mm)."""
+    from kpservo.identify.synthetic import plane_basis
+
+    errs = []
+    for seed in range(8):
+        rng = np.random.default_rng(90 + seed)
+        seq, n = planar(rng)
+        E = plane_basis(n)
+        R, t = seq.R.copy(), seq.t.copy()
+        for k in range(len(R)):
+            N = rodrigues(E @ rng.normal(scale=np.deg2rad(1.0), size=2))
+            b = R[k] @ seq.centroid + t[k]
+            t[k], R[k] = N @ (t[k] - b) + b, N @ R[k]
+        cs = discover_config_space(
+            f32(R), f32(t), ref_centroid=f32(seq.centroid), inputs=f32(seq.u),
+            noise_floor_r=2e-2,
+        )  # fmt: skip
+        assert (int(cs.d_t), int(cs.d_r)) == (2, 1)
+        errs.append(np.linalg.norm(in_plane(np.asarray(cs.pivot) - seq.c0, n)))
+    assert max(errs) < 3e-3, errs
+
+
 # ---- the map f and its way back ------------------------------------------------------
 
 
