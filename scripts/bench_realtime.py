@@ -11,14 +11,17 @@ A single noisy frame instead tilts the reprojection fit, which takes the referen
 1.41° against KU's 0.91° here, where with the averaged reference the fit is the better one.
 
 One step is what AxisServo does per frame after acquisition: track the keypoints into the new
-frame (anchored pyramidal LK + forward–backward), sample depth (5×5 median) and back-project,
-the pose estimator against the reference points (the pipeline's: RANSAC-KU, then the
-reprojection fit started from the KU and the last pose), map the pose to the configuration
-(``config_of``: the jitted ``to_config``), one PD step (``_ScalarPD``: the jitted ``pd_step``).
+frame (anchored pyramidal LK + forward–backward, ``TrackingConfig(tracker="lk_anchored")``; the
+servo's default ``lk`` adds a per-point affine refinement: ``--tracker lk``), sample depth
+(5×5 median) and back-project, the pose estimator against the reference points (the
+pipeline's: RANSAC-KU, then the reprojection fit started from the KU and the last pose), map
+the pose to the configuration (``config_of``: the jitted ``to_config``), one PD step
+(``_ScalarPD``: the jitted ``pd_step``).
 
 Rows (same frames, same keypoints, measured in this run):
   jax          the loop as shipped: the JAX PoseEstimator with the real-time settings
-               (``REALTIME_ESTIMATOR``; --hypotheses, --refine-iterations override them)
+               (``REALTIME_ESTIMATOR``, TrackingConfig's default; --hypotheses,
+               --refine-iterations override them)
   jax_default  the same with the estimator's defaults (``PoseEstimatorConfig()``): the
                accuracy the real-time settings must keep
   numpy        baseline: the same step with a vectorised NumPy RANSAC-Kabsch (256 hypotheses)

@@ -202,12 +202,12 @@ def servo_config(a: argparse.Namespace):
     lowered to it, with a warning that the run's result.json keeps in ``notes``."""
     import dataclasses
 
-    from kpservo.pipeline.estimate import PoseEstimatorConfig
+    from kpservo.pipeline.estimate import REALTIME_ESTIMATOR
     from kpservo.pipeline.rvr import AxisServoConfig, TrackingConfig
 
     st = settings(a)
     try:
-        est = PoseEstimatorConfig(**st["estimator"])
+        est = dataclasses.replace(REALTIME_ESTIMATOR, **st["estimator"])
         tracking = TrackingConfig(**{"matcher": a.matcher, **st["tracking"]}, estimator=est)
         cfg = AxisServoConfig(**{"max_steps": a.max_steps, **st["controller"]},
                               tracking=tracking)  # fmt: skip

@@ -9,7 +9,12 @@ from typing import Any
 
 import numpy as np
 
-from kpservo.pipeline.estimate import PoseEstimate, PoseEstimator, PoseEstimatorConfig
+from kpservo.pipeline.estimate import (
+    REALTIME_ESTIMATOR,
+    PoseEstimate,
+    PoseEstimator,
+    PoseEstimatorConfig,
+)
 from kpservo.pipeline.identification import DepthSamplingConfig, Identification
 from kpservo.rgbd import RGBDFrame
 from kpservo.vision.camera import frame_points
@@ -88,7 +93,8 @@ class TrackingConfig:
         matcher: re-identification method for acquisition (see Reidentifier); SIFT is
             rotation-invariant, which an in-place turn needs.
         tracker: temporal tracker between acquisitions ("lk", "lk_anchored").
-        depth: depth sampling at keypoints. estimator: RANSAC-KU settings.
+        depth: depth sampling at keypoints. estimator: the pose estimator's settings, by
+            default its real-time preset (``REALTIME_ESTIMATOR``: 64 hypotheses, 4 LM steps).
         reacquire_fraction: re-match against I_0 when fewer than this fraction of the
             acquired inliers are still inliers (tracks die during long turns).
         min_inliers: fewer inliers than this count as a lost pose.
@@ -98,7 +104,7 @@ class TrackingConfig:
     matcher: str = "sift"
     tracker: str = "lk"
     depth: DepthSamplingConfig = dataclasses.field(default_factory=DepthSamplingConfig)
-    estimator: PoseEstimatorConfig = dataclasses.field(default_factory=PoseEstimatorConfig)
+    estimator: PoseEstimatorConfig = REALTIME_ESTIMATOR
     reacquire_fraction: float = 0.3
     min_inliers: int = 12
     seed: int = 0
