@@ -2,6 +2,7 @@
 
 from kpservo.identify.configspace import (
     CONFIG_DIM,
+    DEFAULT_MIN_EXPLAINED,
     DEFAULT_NOISE_FLOOR_R_RAD,
     DEFAULT_NOISE_FLOOR_T_M,
     DEFAULT_RATIO_THRESHOLD,
@@ -21,6 +22,7 @@ from kpservo.identify.inputmap import (
 
 __all__ = [
     "CONFIG_DIM",
+    "DEFAULT_MIN_EXPLAINED",
     "DEFAULT_NOISE_FLOOR_R_RAD",
     "DEFAULT_NOISE_FLOOR_T_M",
     "DEFAULT_RATIO_THRESHOLD",

@@ -49,6 +49,12 @@ DEFAULT_NOISE_FLOOR_R_RAD = 1e-2  # 0.57°
 TRACKED_NOISE_FLOOR_R_RAD = 2e-2  # 1.15°
 # The paper's rank threshold: σ_d / σ_{d+1} ≥ 10 (Section III-B).
 DEFAULT_RATIO_THRESHOLD = 10.0
+# With the commands known (``inputs=``), a direction is motion only if they explain at least this
+# share (R²) of its per-step increments. Pose noise is not driven by the inputs: its increments
+# give R² ≈ m/T (0.03 for 3 inputs over 120 steps); a driven direction gives R² ≈ 1 − 2σ²/(2σ² +
+# step²) (0.97–1.0 on the T-shape, where stereo tilt noise of 1.6–2° RMS rose above the floor
+# and read as motion; its R² was 0.000–0.003).
+DEFAULT_MIN_EXPLAINED = 0.1
 
 # Slots of the fixed-shape configuration q = [q_t; q_r] (6,): the three translation
 # coordinates first, then the three rotation coordinates (inactive entries 0).
@@ -205,7 +211,31 @@ def _principal(X: jnp.ndarray, w: jnp.ndarray, centre: bool):
     return evecs * sign, sv, sv / jnp.sqrt(n), mean
 
 
-def _rank(sv: jnp.ndarray, rms: jnp.ndarray, ratio_threshold: float, floor: float) -> jnp.ndarray:
+def _explained(dX: jnp.ndarray, ww: jnp.ndarray, u: jnp.ndarray, axes: jnp.ndarray) -> jnp.ndarray:
+    """Share of each principal direction's per-step motion that the commands explain.
+
+    dX: (T−1, 3) per-step increments, ww: (T−1,) weights of the steps, u: (T−1, m) commands
+    (u_k between poses k and k+1), axes: (3, 3) directions as columns. Returns (3,) R² of the
+    least-squares fit of dX · a_i on u_k (no intercept, as q̇ = M u has none), in [0, 1].
+    """
+    sw = jnp.sqrt(ww)[:, None]
+    U = jnp.where(ww[:, None] > 0, u, 0.0) * sw  # where: unused steps' inputs may be NaN
+    Y = jnp.where(ww[:, None] > 0, dX @ axes, 0.0) * sw
+    Uq, s, _ = jnp.linalg.svd(U, full_matrices=False)
+    Uq = Uq * (s > 1e-6 * jnp.max(s))  # rank-safe basis of the input span
+    res = Y - Uq @ (Uq.T @ Y)
+    tot = jnp.sum(Y**2, axis=0)
+    return jnp.where(tot > 0, 1.0 - jnp.sum(res**2, axis=0) / jnp.where(tot > 0, tot, 1.0), 0.0)
+
+
+def _rank(
+    sv: jnp.ndarray,
+    rms: jnp.ndarray,
+    ratio_threshold: float,
+    floor: float,
+    explained: jnp.ndarray | None = None,
+    min_explained: float = 0.0,
+) -> jnp.ndarray:
     """Number of active directions d ∈ {0, 1, 2, 3} from sorted σ (3,) and RMS amplitudes (3,).
 
     Rule (σ_4 := 0; "above the floor" means RMS amplitude σ_i/√T ≥ floor, a prefix 1..n):
@@ -216,9 +246,13 @@ def _rank(sv: jnp.ndarray, rms: jnp.ndarray, ratio_threshold: float, floor: floa
     above the noise in the next one is kept even if it is 10× below the previous one (planar
     30 cm × 2 cm motion with 1 mm noise gives 2); and a straight line with sideways drift above
     the floor but no 10× gap below it falls back to the first clear gap — the paper's
-    σ_1/σ_2 ≥ 10 → rank 1 (Section III-B).
+    σ_1/σ_2 ≥ 10 → rank 1 (Section III-B). With ``explained`` (R² of each direction's
+    increments on the commands), "above the floor" also needs R² ≥ ``min_explained``, and stops
+    at the first direction that fails (the prefix rule).
     """
     above = rms >= floor
+    if explained is not None:
+        above = jnp.cumprod(above & (explained >= min_explained)).astype(bool)
     nxt = jnp.concatenate([sv[1:], jnp.zeros(1, sv.dtype)])
     gap = above & (sv >= ratio_threshold * nxt)
     idx = jnp.arange(1, 4)
@@ -282,6 +316,7 @@ def discover_config_space(
     pivot_reg_rel: float = 1e-2,
     pivot_reg_abs: float = 1e-6,
     inputs: jnp.ndarray | None = None,
+    min_explained: float = DEFAULT_MIN_EXPLAINED,
 ) -> ConfigSpace:
     """Identify the configuration space from relative poses (paper Section II-A).
 
@@ -303,7 +338,11 @@ def discover_config_space(
         pivot_reg_rel, pivot_reg_abs: pivot regulariser λ = rel·tr(G)/3 + abs·T (rad²).
         inputs: (T−1, m) optional commands of the excitation, u_k acting between poses k and
             k+1; when given (increment criterion), the pivot is the point whose motion is best
-            explained by a constant linear input map (see ``_solve_pivot``).
+            explained by a constant linear input map (see ``_solve_pivot``), and a principal
+            direction counts as motion only if the commands explain at least ``min_explained``
+            of its per-step increments (R², ``DEFAULT_MIN_EXPLAINED``): pose noise that rises
+            above the floor is not driven by them.
+        min_explained: that share; 0 turns the test off.
 
     Returns:
         ConfigSpace (fixed shape; jit/vmap-friendly: all options are Python constants).
@@ -325,6 +364,8 @@ def discover_config_space(
         )
     if not ratio_threshold >= 1.0:
         raise ValueError(f"ratio_threshold must be ≥ 1, got {ratio_threshold}")
+    if not 0.0 <= min_explained < 1.0:
+        raise ValueError(f"min_explained must lie in [0, 1), got {min_explained}")
     dtype = jnp.result_type(R.dtype, t.dtype, jnp.float32)
     w = jnp.ones(T, dtype) if valid is None else jnp.asarray(valid).reshape(T).astype(dtype)
     c_ref = (
@@ -351,6 +392,7 @@ def discover_config_space(
         pivot_criterion=pivot_criterion,
         pivot_reg_rel=float(pivot_reg_rel),
         pivot_reg_abs=float(pivot_reg_abs),
+        min_explained=float(min_explained),
     )
 
 
@@ -366,6 +408,7 @@ def discover_config_space(
         "pivot_criterion",
         "pivot_reg_rel",
         "pivot_reg_abs",
+        "min_explained",
     ),
 )
 def _discover(
@@ -383,6 +426,7 @@ def _discover(
     pivot_criterion,
     pivot_reg_rel,
     pivot_reg_abs,
+    min_explained,
 ) -> ConfigSpace:
     dtype = R.dtype
     # Unused frames (valid False, or any non-finite entry) may hold NaN/inf: give them weight 0
@@ -394,7 +438,15 @@ def _discover(
     t = jnp.where(use[:, None], t, 0.0)
     r = jax.vmap(so3.log)(R)  # (T, 3) radians
     axes_r, sv_r, rms_r, mean_r = _principal(r, w, centre)
-    d_r = _rank(sv_r, rms_r, ratio_threshold, noise_floor_r)
+    test = u_in is not None and min_explained > 0
+    if test:
+        ww = w[1:] * w[:-1]
+        # the rotation's per-step increment, log(R_{k+1} R_kᵀ): no 2π jump where log R wraps
+        dr = jax.vmap(so3.log)(jnp.einsum("kij,klj->kil", R[1:], R[:-1]))
+        ex_r = _explained(dr, ww, u_in, axes_r)
+        d_r = _rank(sv_r, rms_r, ratio_threshold, noise_floor_r, ex_r, min_explained)
+    else:
+        d_r = _rank(sv_r, rms_r, ratio_threshold, noise_floor_r)
 
     if translation_origin == "pivot":
         # The pivot from the poses as the discovered rotation space has them: each rotation's
@@ -411,7 +463,11 @@ def _discover(
         pivot = jnp.zeros(3, dtype)
     tau = t + jnp.einsum("kij,j->ki", R, pivot) - pivot
     axes_t, sv_t, rms_t, mean_t = _principal(tau, w, centre)
-    d_t = _rank(sv_t, rms_t, ratio_threshold, noise_floor_t)
+    if test:
+        ex_t = _explained(tau[1:] - tau[:-1], ww, u_in, axes_t)
+        d_t = _rank(sv_t, rms_t, ratio_threshold, noise_floor_t, ex_t, min_explained)
+    else:
+        d_t = _rank(sv_t, rms_t, ratio_threshold, noise_floor_t)
 
     idx = jnp.arange(3)
     mask_t, mask_r = idx < d_t, idx < d_r

@@ -18,7 +18,11 @@ import numpy as np
 
 from kpservo.geometry.reprojection import ray_depth_samples
 from kpservo.identify import ConfigSpace, discover_config_space, fit_input_map_report
-from kpservo.identify.configspace import DEFAULT_NOISE_FLOOR_T_M, TRACKED_NOISE_FLOOR_R_RAD
+from kpservo.identify.configspace import (
+    DEFAULT_MIN_EXPLAINED,
+    DEFAULT_NOISE_FLOOR_T_M,
+    TRACKED_NOISE_FLOOR_R_RAD,
+)
 from kpservo.pipeline.estimate import PoseEstimator, PoseEstimatorConfig
 from kpservo.pipeline.protocols import Actuator, RGBDSource
 from kpservo.rgbd import Intrinsics, RGBDFrame
@@ -86,6 +90,9 @@ class IdentificationConfig:
             counts as noise (see discover_config_space); the defaults and their reasons are
             ``identify.configspace`` (``TRACKED_NOISE_FLOOR_R_RAD``: the batch engine's too).
         translation_origin: "pivot" (pivot-compensated translations) or "raw" (paper's KU t).
+        min_explained: with the pivot, a principal direction counts as motion only if the
+            excitation commands explain this share (R²) of its per-step increments (see
+            discover_config_space, ``DEFAULT_MIN_EXPLAINED``); 0 = the paper's rule alone.
         robust_fit: fit M with a Huber loss (IRLS) instead of plain least squares.
         still_frames: K, frames of the still body recorded before the excitation; I_0's depth
             is their per-pixel mean (``average_still_frames``), the reference 3D points of every
@@ -109,6 +116,7 @@ class IdentificationConfig:
     noise_floor_t_m: float = DEFAULT_NOISE_FLOOR_T_M
     noise_floor_r_rad: float = TRACKED_NOISE_FLOOR_R_RAD
     translation_origin: str = "pivot"
+    min_explained: float = DEFAULT_MIN_EXPLAINED
     robust_fit: bool = False
     still_frames: int = 30
     reference_passes: int = 3
@@ -117,6 +125,8 @@ class IdentificationConfig:
     def __post_init__(self) -> None:
         if self.still_frames < 1:
             raise ValueError(f"still_frames must be >= 1, got {self.still_frames}")
+        if not 0.0 <= self.min_explained < 1.0:
+            raise ValueError(f"min_explained must lie in [0, 1), got {self.min_explained}")
         if self.reference_passes < 0:
             raise ValueError(f"reference_passes must be >= 0, got {self.reference_passes}")
         if self.max_seeds < 3:
@@ -483,6 +493,7 @@ def identify_from_frames(
         valid=jnp.asarray(ok),
         # the commands let the pivot estimate project the inputs out (exact without noise)
         inputs=jnp.asarray(commands, jnp.float32) if cfg.translation_origin == "pivot" else None,
+        min_explained=cfg.min_explained,
     )
     q = np.asarray(space.to_configs(jnp.asarray(R), jnp.asarray(t)))
     qd = np.asarray(space.trim(jnp.asarray(q)))

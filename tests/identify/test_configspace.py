@@ -242,6 +242,38 @@ def test_pivot_is_not_moved_by_per_frame_tilt_noise():
     assert max(errs) < 3e-3, errs
 
 
+def test_commands_tell_motion_from_pose_noise_above_the_floor():
+    """Per-frame tilt noise of 2° RMS (above the 1.15° floor of tracked poses) reads as two
+    more rotation directions by the SVD alone; the commands explain none of its increments
+    (R² ≈ 0 against ≈ 1 for the hinge), so with them the space is the mechanism's."""
+    from kpservo.identify.synthetic import plane_basis
+
+    for seed in range(4):
+        rng = np.random.default_rng(110 + seed)
+        seq, n = planar(rng)
+        E = plane_basis(n)
+        R, t = seq.R.copy(), seq.t.copy()
+        for k in range(len(R)):
+            N = rodrigues(E @ rng.normal(scale=np.deg2rad(2.0), size=2))
+            b = R[k] @ seq.centroid + t[k]
+            t[k], R[k] = N @ (t[k] - b) + b, N @ R[k]
+        kw = dict(ref_centroid=f32(seq.centroid), inputs=f32(seq.u), noise_floor_r=2e-2)
+        cs = discover_config_space(f32(R), f32(t), **kw)
+        assert (int(cs.d_t), int(cs.d_r)) == (2, 1)
+        off = discover_config_space(f32(R), f32(t), min_explained=0.0, **kw)
+        assert int(off.d_r) > 1  # the paper's rule alone counts the noise
+
+
+def test_commands_test_survives_a_turn_past_180_degrees():
+    """log R wraps at π; the test reads per-step increments log(R_{k+1} R_kᵀ), which do not."""
+    rng = np.random.default_rng(5)
+    u = np.abs(rng.normal(size=(120, 1))) + 0.5  # always turning one way: ~6 rad in all
+    seq = turn_in_place(rng, u=u, noise_t=NOISE_T, noise_r=NOISE_R)
+    assert 0.05 * np.sum(u) > 2 * np.pi  # the turn wraps log R at least once
+    cs = discover(seq, inputs=f32(seq.u))
+    assert (int(cs.d_t), int(cs.d_r)) == (0, 1)
+
+
 # ---- the map f and its way back ------------------------------------------------------
 
 
