@@ -166,11 +166,13 @@ def test_gradient_finite_at_identity_and_matches_svd():
     def loss(Q, method):
         return jnp.sum(kabsch_umeyama(P, Q, method=method).pose.R * target)
 
-    g_id = jax.jit(jax.grad(loss), static_argnums=1)(P, "horn_power")  # Q = P: R = I
+    # Eager, not jitted: horn_power is ~10^4 scalar ops written out (20 squarings of a 4×4),
+    # whose gradient XLA takes minutes to compile on a CPU and an eager pass a second to run.
+    g_id = jax.grad(loss)(P, "horn_power")  # Q = P: R = I
     assert np.all(np.isfinite(np.asarray(g_id)))
     Q = P @ target.T + 0.05 * jnp.asarray(rng.normal(size=(20, 3)), jnp.float32)
-    g_pow = jax.jit(jax.grad(loss), static_argnums=1)(Q, "horn_power")
-    g_svd = jax.jit(jax.grad(loss), static_argnums=1)(Q, "svd")
+    g_pow = jax.grad(loss)(Q, "horn_power")
+    g_svd = jax.grad(loss)(Q, "svd")
     np.testing.assert_allclose(g_pow, g_svd, atol=2e-3 * float(jnp.abs(g_svd).max()))
 
 
