@@ -68,9 +68,14 @@ def test_record_identify_servo_on_the_twin(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     r = result(tmp_path, "servo")
     assert r["converged"] and r["dof"] == "translation"
-    # The settings reached the servo (and are recorded with the run), the rest stay defaults.
+    # The settings reached the servo (and are recorded with the run), the rest stay defaults:
+    # the estimator's are its real-time preset's.
+    from kpservo.pipeline.estimate import REALTIME_ESTIMATOR
+
     assert (r["controller"]["kp"], r["controller"]["kd"]) == (0.3, 0.25)
-    assert r["estimator"]["threshold_m"] == 0.025 and r["estimator"]["num_hypotheses"] == 256
+    assert r["estimator"]["threshold_m"] == 0.025
+    assert r["estimator"]["num_hypotheses"] == REALTIME_ESTIMATOR.num_hypotheses == 64
+    assert r["estimator"]["refine_iterations"] == REALTIME_ESTIMATOR.refine_iterations
     assert r["controller"]["max_angular_rad_s"] <= r["safety_caps"]["max_angular_rad_s"]
     assert r["goal"] - r["start"] == pytest.approx(0.1)
     assert abs(r["true_error"]) < 0.02
