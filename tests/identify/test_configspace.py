@@ -216,23 +216,30 @@ def test_pivot_with_inputs_is_exact_on_noise_free_mechanism():
     assert np.linalg.norm(in_plane(np.asarray(cs.pivot) - seq.c0, n)) < 1e-3
 
 
+def _tilted(seq: Sequence, n: np.ndarray, rng, deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The poses with a per-frame tilt error (``deg`` RMS per in-plane axis about the body's
+    centroid, as stereo depth gives) -> (R, t)."""
+    from kpservo.identify.synthetic import plane_basis
+
+    E = plane_basis(n)
+    R, t = seq.R.copy(), seq.t.copy()
+    for k in range(len(R)):
+        N = rodrigues(E @ rng.normal(scale=np.deg2rad(deg), size=2))
+        b = R[k] @ seq.centroid + t[k]
+        t[k], R[k] = N @ (t[k] - b) + b, N @ R[k]
+    return R, t
+
+
 def test_pivot_is_not_moved_by_per_frame_tilt_noise():
     """Per-frame tilt errors of the pose estimates (1° about in-plane axes through the body's
     centroid, what stereo depth gives) leave the pivot where it is: the pivot is solved from
     the rotations projected onto the discovered rotation space (before the projection the
     same sequences gave 19–27 mm)."""
-    from kpservo.identify.synthetic import plane_basis
-
     errs = []
     for seed in range(8):
         rng = np.random.default_rng(90 + seed)
         seq, n = planar(rng)
-        E = plane_basis(n)
-        R, t = seq.R.copy(), seq.t.copy()
-        for k in range(len(R)):
-            N = rodrigues(E @ rng.normal(scale=np.deg2rad(1.0), size=2))
-            b = R[k] @ seq.centroid + t[k]
-            t[k], R[k] = N @ (t[k] - b) + b, N @ R[k]
+        R, t = _tilted(seq, n, rng, 1.0)
         cs = discover_config_space(
             f32(R), f32(t), ref_centroid=f32(seq.centroid), inputs=f32(seq.u),
             noise_floor_r=2e-2,
@@ -246,17 +253,10 @@ def test_commands_tell_motion_from_pose_noise_above_the_floor():
     """Per-frame tilt noise of 2° RMS (above the 1.15° floor of tracked poses) reads as two
     more rotation directions by the SVD alone; the commands explain none of its increments
     (R² ≈ 0 against ≈ 1 for the hinge), so with them the space is the mechanism's."""
-    from kpservo.identify.synthetic import plane_basis
-
     for seed in range(4):
         rng = np.random.default_rng(110 + seed)
         seq, n = planar(rng)
-        E = plane_basis(n)
-        R, t = seq.R.copy(), seq.t.copy()
-        for k in range(len(R)):
-            N = rodrigues(E @ rng.normal(scale=np.deg2rad(2.0), size=2))
-            b = R[k] @ seq.centroid + t[k]
-            t[k], R[k] = N @ (t[k] - b) + b, N @ R[k]
+        R, t = _tilted(seq, n, rng, 2.0)
         kw = dict(ref_centroid=f32(seq.centroid), inputs=f32(seq.u), noise_floor_r=2e-2)
         cs = discover_config_space(f32(R), f32(t), **kw)
         assert (int(cs.d_t), int(cs.d_r)) == (2, 1)
