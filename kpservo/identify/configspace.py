@@ -211,6 +211,13 @@ def _principal(X: jnp.ndarray, w: jnp.ndarray, centre: bool):
     return evecs * sign, sv, sv / jnp.sqrt(n), mean
 
 
+def _input_basis(U: jnp.ndarray) -> jnp.ndarray:
+    """(K, m) weighted inputs -> (K, m) orthonormal basis of their column span, the columns of
+    negligible singular value zeroed (rank-safe)."""
+    Uq, s, _ = jnp.linalg.svd(U, full_matrices=False)
+    return Uq * (s > 1e-6 * jnp.max(s))
+
+
 def _explained(dX: jnp.ndarray, ww: jnp.ndarray, u: jnp.ndarray, axes: jnp.ndarray) -> jnp.ndarray:
     """Share of each principal direction's per-step motion that the commands explain.
 
@@ -221,8 +228,7 @@ def _explained(dX: jnp.ndarray, ww: jnp.ndarray, u: jnp.ndarray, axes: jnp.ndarr
     sw = jnp.sqrt(ww)[:, None]
     U = jnp.where(ww[:, None] > 0, u, 0.0) * sw  # where: unused steps' inputs may be NaN
     Y = jnp.where(ww[:, None] > 0, dX @ axes, 0.0) * sw
-    Uq, s, _ = jnp.linalg.svd(U, full_matrices=False)
-    Uq = Uq * (s > 1e-6 * jnp.max(s))  # rank-safe basis of the input span
+    Uq = _input_basis(U)
     res = Y - Uq @ (Uq.T @ Y)
     tot = jnp.sum(Y**2, axis=0)
     return jnp.where(tot > 0, 1.0 - jnp.sum(res**2, axis=0) / jnp.where(tot > 0, tot, 1.0), 0.0)
@@ -289,9 +295,7 @@ def _solve_pivot(R, t, w, ref_centroid, criterion, reg_rel, reg_abs, inputs=None
         if inputs is not None:
             # where, not only a product: inputs of unused steps may be NaN (0 · NaN is NaN).
             U = jnp.where(ww[:, None] > 0, inputs, 0.0) * ww[:, None]  # (T−1, m)
-            Uq, s, _ = jnp.linalg.svd(U, full_matrices=False)
-            keep = s > 1e-6 * jnp.max(s)  # rank-safe basis of the input span
-            Uq = Uq * keep
+            Uq = _input_basis(U)
             sw = ww[:, None]
             A = A - jnp.einsum("km,mij->kij", Uq, jnp.einsum("km,kij->mij", Uq, A * sw[..., None]))
             b = b - Uq @ (Uq.T @ (b * sw))
