@@ -23,7 +23,8 @@ Two estimators run side by side on the same frames:
 
 Writes into the Hydra run dir: ``metrics.json`` (``rotation_error_deg`` and
 ``translation_error_m``, each ``{median, p90}`` over frames 1..T-1, for ours; the same for
-``baseline``; their ratios ``ratio_to_baseline``; the registration's fit and gate),
+``baseline``; their ratios ``ratio_to_baseline``; the registration's fit and gate; for each,
+``lever_arm``: the translation error explained as a rotation about a point b, see ``lever_arm``),
 ``per_frame.csv`` and ``errors.png``.
 """
 
@@ -382,6 +383,29 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(np.arccos(c))), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
 
 
+def lever_arm(results: list[dict], folder) -> dict:
+    """Least-squares b in t_est,k − t_ref,k ≈ (I − R_ref,k) b over frames 1..T-1: the part of
+    the translation error that a rotation about a point b (camera-s coordinates, metres) other
+    than the camera centre explains, e.g. a rotation error of the estimate (or of the reference)
+    about the scene it sees. Returns b, |b| and the median translation error before and after
+    removing it (a diagnostic: nothing is corrected with it)."""
+    A, y = [], []
+    for k in range(1, len(results)):
+        G = folder.relative_pose(k, 0)
+        A.append(np.eye(3) - G[:3, :3])
+        y.append(results[k]["T"][:3, 3] - G[:3, 3])
+    A, y = np.concatenate(A), np.concatenate(y)
+    b = np.linalg.lstsq(A, y, rcond=None)[0]
+    before = np.linalg.norm(y.reshape(-1, 3), axis=1)
+    after = np.linalg.norm((y - A @ b).reshape(-1, 3), axis=1)
+    return {
+        "b_m": [float(x) for x in b],
+        "norm_m": float(np.linalg.norm(b)),
+        "translation_median_m": float(np.median(before)),
+        "translation_median_without_m": float(np.median(after)),
+    }
+
+
 def summary(values: np.ndarray) -> dict:
     return {"median": float(np.median(values)), "p90": float(np.percentile(values, 90))}
 
@@ -490,6 +514,7 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
         "chained_frames": int(sum(r["chained"] for r in ours[1:])),
         "mean_inliers": float(np.mean([r["num_inliers"] for r in ours[1:]])),
         "registration": reg_info,
+        "lever_arm": lever_arm(ours, folder),
         "seconds": t_ours,
     }
     log.info(
@@ -507,6 +532,7 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
             "rotation_error_deg": summary(base_err[1:, 0]),
             "translation_error_m": summary(base_err[1:, 1]),
             "mean_inliers": float(np.mean([r["num_inliers"] for r in base[1:]])),
+            "lever_arm": lever_arm(base, folder),
             "seconds": time.perf_counter() - t0,
         }
         metrics["ratio_to_baseline"] = {

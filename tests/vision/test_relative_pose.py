@@ -63,6 +63,38 @@ def test_ray_refinement_beats_kabsch_under_depth_noise():
     assert e1[0] < 0.7 * e0[0] and e1[1] < 0.7 * e0[1], (e0, e1)
 
 
+def test_lever_arm_recovers_a_rotation_about_another_point():
+    """Estimates whose rotation is 8 % short of the reference, about a scene point c: their
+    translation error is (I − R_ref) b-like with b near c·0.08, and removing the fitted b leaves
+    much less of it; an exact estimate gives b = 0."""
+    rng = np.random.default_rng(3)
+    c = np.array([0.3, -0.2, 2.0])  # the scene the camera sees, camera-0 coordinates
+    refs, ests = [np.eye(4)], [{"T": np.eye(4)}]
+    for _ in range(30):
+        w = rng.normal(0.0, 0.06, 3)
+        R_ref = Rotation.from_rotvec(w).as_matrix()
+        R_est = Rotation.from_rotvec(0.92 * w).as_matrix()
+        t_ref = rng.normal(0.0, 0.1, 3)
+        G, T = np.eye(4), np.eye(4)
+        G[:3, :3], G[:3, 3] = R_ref, t_ref
+        # same image of c: R_est c + t_est = R_ref c + t_ref
+        T[:3, :3], T[:3, 3] = R_est, R_ref @ c + t_ref - R_est @ c
+        refs.append(G)
+        ests.append({"T": T})
+
+    class Folder:
+        def relative_pose(self, k, s=0):
+            assert s == 0
+            return refs[k]
+
+    la = rp.lever_arm(ests, Folder())
+    assert la["translation_median_m"] > 5e-3
+    assert la["translation_median_without_m"] < 0.2 * la["translation_median_m"], la
+    np.testing.assert_allclose(la["b_m"], -0.08 * c, atol=0.03)
+    exact = rp.lever_arm([{"T": g} for g in refs], Folder())
+    assert exact["norm_m"] < 1e-9 and exact["translation_median_m"] == 0.0
+
+
 def test_registration_gate_on_the_real_windows(redkitchen_window):
     """Raw 7-Scenes depth is not registered to colour: the fit (s ≈ 0.9, a few px) passes the
     gate. The same frames with their depth warped by that fit are registered data: the free
