@@ -55,6 +55,15 @@ gain_sets:
   stiff:
   - 0.4
   - 0.3
+profile_dir: null
 jax_cache_dir: ~/.cache/kpservo/jax
 aggregate: true
 write_worlds: true
+distributed:
+  enabled: false
+  coordinator: null
+  port: null
+  num_processes: null
+  process_id: null
+  cpu_collectives: gloo
+  timeout_s: 300
