@@ -383,18 +383,15 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(np.arccos(c))), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
 
 
-def lever_arm(results: list[dict], folder) -> dict:
+def lever_arm(results: list[dict], refs: list[np.ndarray]) -> dict:
     """Least-squares b in t_est,k − t_ref,k ≈ (I − R_ref,k) b over frames 1..T-1: the part of
     the translation error that a rotation about a point b (camera-s coordinates, metres) other
     than the camera centre explains, e.g. a rotation error of the estimate (or of the reference)
     about the scene it sees. Returns b, |b| and the median translation error before and after
-    removing it (a diagnostic: nothing is corrected with it)."""
-    A, y = [], []
-    for k in range(1, len(results)):
-        G = folder.relative_pose(k, 0)
-        A.append(np.eye(3) - G[:3, :3])
-        y.append(results[k]["T"][:3, 3] - G[:3, 3])
-    A, y = np.concatenate(A), np.concatenate(y)
+    removing it (a diagnostic: nothing is corrected with it). refs: the reference poses of
+    frames 0..T-1 relative to frame 0, (4, 4) each."""
+    A = np.concatenate([np.eye(3) - G[:3, :3] for G in refs[1:]])
+    y = np.concatenate([r["T"][:3, 3] - G[:3, 3] for r, G in zip(results[1:], refs[1:])])
     b = np.linalg.lstsq(A, y, rcond=None)[0]
     before = np.linalg.norm(y.reshape(-1, 3), axis=1)
     after = np.linalg.norm((y - A @ b).reshape(-1, 3), axis=1)
@@ -480,11 +477,10 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
     return est, info
 
 
-def evaluate(results: list[dict], folder) -> np.ndarray:
-    """(T, 2) rotation (deg), translation (m) errors; row 0 is the reference (0, 0)."""
-    return np.array(
-        [pose_errors(r["T"], folder.relative_pose(k, 0)) for k, r in enumerate(results)]
-    )
+def evaluate(results: list[dict], refs: list[np.ndarray]) -> np.ndarray:
+    """(T, 2) rotation (deg), translation (m) errors against the reference poses (frame k
+    relative to frame 0); row 0 is the reference (0, 0)."""
+    return np.array([pose_errors(r["T"], G) for r, G in zip(results, refs, strict=True)])
 
 
 def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
@@ -503,7 +499,8 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
     est, reg_info = make_estimator(cfg, folder, frames)
     ours = est.run(frames)
     t_ours = time.perf_counter() - t0
-    err = evaluate(ours, folder)
+    refs = [folder.relative_pose(k, 0) for k in range(len(folder))]
+    err = evaluate(ours, refs)
     metrics = {
         "rotation_error_deg": summary(err[1:, 0]),
         "translation_error_m": summary(err[1:, 1]),
@@ -514,7 +511,7 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
         "chained_frames": int(sum(r["chained"] for r in ours[1:])),
         "mean_inliers": float(np.mean([r["num_inliers"] for r in ours[1:]])),
         "registration": reg_info,
-        "lever_arm": lever_arm(ours, folder),
+        "lever_arm": lever_arm(ours, refs),
         "seconds": t_ours,
     }
     log.info(
@@ -526,13 +523,13 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
     if cfg.baseline:
         t0 = time.perf_counter()
         base = baseline_estimator(folder).run(frames)
-        base_err = evaluate(base, folder)
+        base_err = evaluate(base, refs)
         metrics["baseline"] = {
             "description": "SIFT + ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch",
             "rotation_error_deg": summary(base_err[1:, 0]),
             "translation_error_m": summary(base_err[1:, 1]),
             "mean_inliers": float(np.mean([r["num_inliers"] for r in base[1:]])),
-            "lever_arm": lever_arm(base, folder),
+            "lever_arm": lever_arm(base, refs),
             "seconds": time.perf_counter() - t0,
         }
         metrics["ratio_to_baseline"] = {

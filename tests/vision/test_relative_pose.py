@@ -82,16 +82,11 @@ def test_lever_arm_recovers_a_rotation_about_another_point():
         refs.append(G)
         ests.append({"T": T})
 
-    class Folder:
-        def relative_pose(self, k, s=0):
-            assert s == 0
-            return refs[k]
-
-    la = rp.lever_arm(ests, Folder())
+    la = rp.lever_arm(ests, refs)
     assert la["translation_median_m"] > 5e-3
     assert la["translation_median_without_m"] < 0.2 * la["translation_median_m"], la
     np.testing.assert_allclose(la["b_m"], -0.08 * c, atol=0.03)
-    exact = rp.lever_arm([{"T": g} for g in refs], Folder())
+    exact = rp.lever_arm([{"T": g} for g in refs], refs)
     assert exact["norm_m"] < 1e-9 and exact["translation_median_m"] == 0.0
 
 
