@@ -39,7 +39,18 @@ DEFAULT_FOLDERS = [
 
 
 def _rotation_angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    from kpservo.geometry.so3 import log_np
+
+    return float(np.linalg.norm(log_np(R)))
+
+
+def _points(reg, depth_intr, f_d: float, uv0, z0, uv1, z1):
+    """Matched keypoints of frames 0 and k back-projected with depth focal length f_d (the
+    colour one is the registration's s·f_d) -> (P (M, 3), Q (M, 3))."""
+    from kpservo.vision.camera import back_project
+
+    intr = reg.colour_intrinsics(dataclasses.replace(depth_intr, fx=f_d, fy=f_d))
+    return back_project(uv0, z0, intr)[0], back_project(uv1, z1, intr)[0]
 
 
 def check_folder(folder_path: Path, focal_grid: np.ndarray, step: int, seed: int) -> dict:
@@ -47,7 +58,7 @@ def check_folder(folder_path: Path, focal_grid: np.ndarray, step: int, seed: int
     import jax.numpy as jnp
 
     from kpservo.geometry import kabsch_umeyama, ransac_kabsch
-    from kpservo.vision.camera import back_project, estimate_depth_registration, sample_depth
+    from kpservo.vision.camera import estimate_depth_registration, sample_depth
     from kpservo.vision.io import read_rgbd_folder
     from kpservo.vision.matchers import make_matcher
 
@@ -74,13 +85,8 @@ def check_folder(folder_path: Path, focal_grid: np.ndarray, step: int, seed: int
         if ok.sum() < 20 or ref_angle < np.radians(0.5):
             continue  # too few points, or too little turn for a scale
 
-        uv0, uv1, z0, z1 = m.kpts0[ok], m.kpts1[ok], za[ok], zb[ok]
-
-        def points(f_d: float, uv0=uv0, uv1=uv1, z0=z0, z1=z1):
-            intr = reg.colour_intrinsics(dataclasses.replace(d_intr, fx=f_d, fy=f_d))
-            return back_project(uv0, z0, intr)[0], back_project(uv1, z1, intr)[0]
-
-        P, Q = points(d_intr.fx)
+        matched = (m.kpts0[ok], za[ok], m.kpts1[ok], zb[ok])
+        P, Q = _points(reg, d_intr, d_intr.fx, *matched)
         r = ransac_kabsch(
             jax.random.fold_in(key, k), jnp.asarray(P), jnp.asarray(Q),
             jnp.ones(len(P), bool), num_hypotheses=512, threshold=0.03,
@@ -90,7 +96,7 @@ def check_folder(folder_path: Path, focal_grid: np.ndarray, step: int, seed: int
         inl = np.asarray(r.inliers)
         row = []
         for i, f_d in enumerate(focal_grid):
-            P, Q = points(float(f_d))
+            P, Q = _points(reg, d_intr, float(f_d), *matched)
             fit_k = kabsch_umeyama(jnp.asarray(P[inl]), jnp.asarray(Q[inl]))
             R, t = np.asarray(fit_k.R, np.float64), np.asarray(fit_k.t, np.float64)
             res = np.linalg.norm(P[inl] @ R.T + t - Q[inl], axis=1)
