@@ -7,7 +7,8 @@
 # (Until the speed issue this was a multirun over cell.profile, one job and one compile per
 # profile; the per-world results are the same: every cell gets the same world keys.)
 #   python experiments/ablate.py ablation=paper                     # GPU-sized
-#   python experiments/ablate.py ablation=paper worlds=64 max_batch=1024   # CPU-sized
+#   python experiments/ablate.py ablation=paper worlds=64 max_batch=1024 engine.servo_steps=120
+#       # CPU-sized: 3,840 rollouts in ~42 min on a 2-core CPU (README, "Ablations")
 name: paper
 worlds: 256
 max_batch: 4096

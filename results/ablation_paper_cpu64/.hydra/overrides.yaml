@@ -1,0 +1,4 @@
+- ablation=paper
+- worlds=64
+- max_batch=1024
+- engine.servo_steps=120
