@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /tmp/cpu/ablation_smoke
+    dir: results/ablation_smoke
   sweep:
     dir: multirun/ablate/${name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -123,14 +123,13 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/tmp/cpu/ablation_smoke
+    - hydra.run.dir=results/ablation_smoke
     - hydra.mode=RUN
-    task:
-    - ablation=smoke
+    task: []
   job:
     name: ablate
     chdir: false
-    override_dirname: ablation=smoke
+    override_dirname: ''
     id: ???
     num: ???
     config_name: ablate
@@ -155,7 +154,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /tmp/cpu/ablation_smoke
+    output_dir: /work/main/results/ablation_smoke
     choices:
       ablation: smoke
       hydra/env: default
