@@ -25,7 +25,7 @@ cell:
   profile: lk_anchored
   pixel_noise_scale: 1.0
   pixel_sigma_px: null
-  depth_sigma_rel: null
+  depth_sigma_rel: 0.001
   outlier_rate: null
   dropout_rate: null
   gains: paper

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/ablation_smoke
+    dir: /tmp/cpu/ablation_smoke
   sweep:
     dir: multirun/ablate/${name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -123,13 +123,14 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/ablation_smoke
+    - hydra.run.dir=/tmp/cpu/ablation_smoke
     - hydra.mode=RUN
-    task: []
+    task:
+    - ablation=smoke
   job:
     name: ablate
     chdir: false
-    override_dirname: ''
+    override_dirname: ablation=smoke
     id: ???
     num: ???
     config_name: ablate
@@ -154,7 +155,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/ablation_smoke
+    output_dir: /tmp/cpu/ablation_smoke
     choices:
       ablation: smoke
       hydra/env: default

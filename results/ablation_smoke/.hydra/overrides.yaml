@@ -1,1 +1,1 @@
-[]
+- ablation=smoke
