@@ -45,7 +45,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, OmegaConf
 
-from kpservo.geometry import Pose, ransac_kabsch
+from kpservo.geometry import Pose, ransac_kabsch, so3
 from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.geometry.reprojection import ReprojectionNoise, estimate_pose_reprojection
 from kpservo.vision.camera import (
@@ -378,9 +378,8 @@ class Estimator:
 
 def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     """(rotation error deg = angle of R_est R_gtᵀ, translation error m = ‖t_est − t_gt‖)."""
-    dR = T_est[:3, :3] @ T_gt[:3, :3].T
-    c = np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.degrees(np.arccos(c))), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+    angle = np.linalg.norm(so3.log_np(T_est[:3, :3] @ T_gt[:3, :3].T))
+    return float(np.degrees(angle)), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
 
 
 def lever_arm(results: list[dict], refs: list[np.ndarray]) -> dict:
@@ -391,7 +390,9 @@ def lever_arm(results: list[dict], refs: list[np.ndarray]) -> dict:
     removing it (a diagnostic: nothing is corrected with it). refs: the reference poses of
     frames 0..T-1 relative to frame 0, (4, 4) each."""
     A = np.concatenate([np.eye(3) - G[:3, :3] for G in refs[1:]])
-    y = np.concatenate([r["T"][:3, 3] - G[:3, 3] for r, G in zip(results[1:], refs[1:])])
+    y = np.concatenate(
+        [r["T"][:3, 3] - G[:3, 3] for r, G in zip(results[1:], refs[1:], strict=True)]
+    )
     b = np.linalg.lstsq(A, y, rcond=None)[0]
     before = np.linalg.norm(y.reshape(-1, 3), axis=1)
     after = np.linalg.norm((y - A @ b).reshape(-1, 3), axis=1)
