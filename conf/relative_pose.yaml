@@ -36,6 +36,9 @@ registration:
   scale: 1.0
   du: 0.0
   dv: 0.0
+  bx: 0.0              # manual: colour camera centre in the depth camera frame (m)
+  by: 0.0
+  baseline: false      # auto: also fit (bx, by); poses are then the depth camera's
   num_frames: 5
   min_gain_px: 0.5     # ... kept only if it lowers the edge cost by >= 0.5 px
   min_gain_rel: 0.1    # ... and by >= 10 % of the identity's cost (else: identity)

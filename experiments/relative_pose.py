@@ -90,6 +90,9 @@ class RegistrationConf:
     scale: float = 1.0  # manual: f_colour / f_depth
     du: float = 0.0  # manual: pixels
     dv: float = 0.0
+    bx: float = 0.0  # manual: the colour camera's centre in the depth camera's frame, metres
+    by: float = 0.0
+    baseline: bool = False  # auto: also fit (bx, by), the parallax a similarity leaves out
     num_frames: int = 5  # auto: frames (evenly spread over the window) used for the fit
     min_gain_px: float = 0.5  # auto: keep the fit only if it lowers the edge cost by this (px)
     min_gain_rel: float = 0.1  # auto: ... and by this fraction of the identity's cost
@@ -353,7 +356,9 @@ class Estimator:
         return T, int(inl.sum()), len(m), ok
 
     def run(self, frames) -> list[dict]:
-        """Poses of frames[k] relative to frames[0] -> per-frame dicts (k = 0 included)."""
+        """Poses of frames[k] relative to frames[0] -> per-frame dicts (k = 0 included); the
+        motion of the depth camera where the registration has a baseline
+        (``colour_to_depth_motion``), else of the colour camera (the same camera then)."""
         base_key = jax.random.key(self.ransac.seed)
         prep = [self.prepare(f) for f in frames]
         out = [dict(T=np.eye(4), num_inliers=-1, num_matches=-1, ok=True, chained=False)]
@@ -373,7 +378,20 @@ class Estimator:
                     if ok2 and n2 > n_in:
                         T, n_in, n_m, ok, chained = T2 @ out[k - 1]["T"], n2, m2, ok2, True
             out.append(dict(T=T, num_inliers=n_in, num_matches=n_m, ok=ok, chained=chained))
-        return out
+        b = self.registration.colour_centre
+        return [dict(r, T=colour_to_depth_motion(r["T"], b)) for r in out]
+
+
+def colour_to_depth_motion(T: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A motion (4, 4) of the colour camera -> the same motion of the depth camera, whose
+    frame (same orientation) has the colour camera's centre at b (metres): t_d = t_c − (R − I) b.
+    The folder's depth (and, for KinectFusion poses, its reference poses) belong to the depth
+    camera; with b = 0 (a similarity registration) nothing changes."""
+    if not np.any(b):
+        return T
+    out = np.array(T, np.float64)
+    out[:3, 3] -= (out[:3, :3] - np.eye(3)) @ b
+    return out
 
 
 def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
@@ -427,7 +445,7 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
     if rc.mode == "none":
         reg = DepthRegistration()
     elif rc.mode == "manual":
-        reg = DepthRegistration(rc.scale, rc.du, rc.dv)
+        reg = DepthRegistration(rc.scale, rc.du, rc.dv, rc.bx, rc.by)
     elif rc.mode == "auto":
         n = len(frames)
         pick = np.unique(np.linspace(0, n - 1, min(rc.num_frames, n)).round().astype(int))
@@ -437,11 +455,12 @@ def make_estimator(cfg: RelativePoseConf, folder, frames) -> tuple[Estimator, di
             folder.intrinsics,
             min_gain_px=rc.min_gain_px,
             min_gain_rel=rc.min_gain_rel,
+            baseline=rc.baseline,
         )
         info.update(fit)
     else:
         raise ValueError(f"registration.mode must be auto, none or manual, got {rc.mode!r}")
-    info.update(scale=reg.scale, du=reg.du, dv=reg.dv)
+    info.update(scale=reg.scale, du=reg.du, dv=reg.dv, bx=reg.bx, by=reg.by)
     mc = cfg.matcher
     if mc.name == "sift":
         matcher = make_matcher(

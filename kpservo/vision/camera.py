@@ -196,30 +196,46 @@ def frame_points(
 
 @dataclasses.dataclass(frozen=True)
 class DepthRegistration:
-    """Similarity map from depth pixels to colour pixels about the principal point c:
+    """Map from depth pixels (u_d, v_d) at depth z to colour pixels, about the principal point c:
 
-        u_c = s · (u_d − c_x) + c_x + du,    v_c = s · (v_d − c_y) + c_y + dv.
+        u_c = s · (u_d − c_x) + c_x + du − s · f_x · b_x / z,   likewise v with (dv, f_y, b_y).
 
     It models an unregistered RGB-D pair (Kinect v1, 7-Scenes) whose colour camera has a
-    different focal length (ratio s = f_colour / f_depth) and a small principal-point offset;
-    the colour/depth baseline's parallax (f·b/z, a few pixels over the working range) is
-    absorbed in (du, dv) at the scene's typical depth. The identity is s = 1, du = dv = 0.
+    different focal length (ratio s = f_colour / f_depth), a small principal-point offset and
+    its centre at b = (b_x, b_y, 0) in the depth camera's frame (same orientation). With b = 0
+    (the default) it is a similarity, and the baseline's parallax (f·b/z, a few pixels over the
+    working range) is absorbed in (du, dv) at the scene's typical depth. The identity is s = 1,
+    du = dv = 0, b = 0.
 
     Attributes:
-        scale: s (dimensionless). du, dv: pixels.
+        scale: s (dimensionless). du, dv: pixels. bx, by: metres.
     """
 
     scale: float = 1.0
     du: float = 0.0
     dv: float = 0.0
+    bx: float = 0.0
+    by: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.scale > 0:
             raise ValueError(f"registration scale must be positive, got {self.scale}")
+        if not (np.isfinite(self.bx) and np.isfinite(self.by)):
+            raise ValueError(f"registration baseline must be finite, got {self.bx}, {self.by}")
 
     @property
     def is_identity(self) -> bool:
-        return self.scale == 1.0 and self.du == 0.0 and self.dv == 0.0
+        return self.is_similarity and self.scale == 1.0 and self.du == 0.0 and self.dv == 0.0
+
+    @property
+    def is_similarity(self) -> bool:
+        """No parallax term (b = 0): the map does not depend on depth."""
+        return self.bx == 0.0 and self.by == 0.0
+
+    @property
+    def colour_centre(self) -> np.ndarray:
+        """(3,) b: the colour camera's centre in the depth camera's frame, metres."""
+        return np.array([self.bx, self.by, 0.0])
 
     def colour_intrinsics(self, depth_intr: Intrinsics) -> Intrinsics:
         """Intrinsics of the colour image implied by the depth camera's and this map."""
@@ -232,18 +248,33 @@ class DepthRegistration:
             depth_intr.height,
         )
 
-    def depth_to_colour(self, uv_d: np.ndarray, intr: Intrinsics) -> np.ndarray:
-        """(N, 2) depth pixels -> (N, 2) colour pixels (float64)."""
+    def depth_to_colour(
+        self, uv_d: np.ndarray, intr: Intrinsics, z: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(N, 2) depth pixels (and their (N,) depths, metres, where b != 0) -> (N, 2) colour
+        pixels (float64)."""
         uv = np.asarray(uv_d, np.float64)
         c = np.array([intr.cx, intr.cy])
-        return self.scale * (uv - c) + c + np.array([self.du, self.dv])
+        out = self.scale * (uv - c) + c + np.array([self.du, self.dv])
+        if self.is_similarity:
+            return out
+        if z is None:
+            raise ValueError("a registration with a baseline needs the depth of each pixel")
+        f = self.scale * np.array([intr.fx, intr.fy])
+        return out - f * self.colour_centre[:2] / np.asarray(z, np.float64)[:, None]
 
     def warp_depth(self, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
-        """Resample a (H, W) depth map onto the colour pixel grid (nearest neighbour: depth is
-        never interpolated across an edge). Pixels that map outside the depth image are 0."""
+        """Resample a (H, W) depth map onto the colour pixel grid. Depth is never interpolated
+        across an edge: a similarity is resampled by nearest neighbour; with a baseline the
+        map depends on depth, so each reading is splatted to its nearest colour pixel (the
+        nearer reading wins) and a gap of the splat with at least 5 of its 3×3 neighbours
+        filled takes the farthest of them (a gap beside an edge is background
+        that the nearer surface's shift uncovered). Pixels that nothing maps to are 0."""
         if self.is_identity:
             return np.asarray(depth, np.float32)
         h, w = depth.shape
+        if not self.is_similarity:
+            return self._splat(np.asarray(depth, np.float32), intr)
         uc, vc = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         ud = (uc - intr.cx - self.du) / self.scale + intr.cx
         vd = (vc - intr.cy - self.dv) / self.scale + intr.cy
@@ -255,6 +286,23 @@ class DepthRegistration:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0.0,
         )
+
+    def _splat(self, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
+        h, w = depth.shape
+        vv, uu = np.nonzero(valid_depth(depth))
+        z = depth[vv, uu]
+        uv = np.rint(self.depth_to_colour(np.stack([uu, vv], 1), intr, z)).astype(np.int64)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        uv, z = uv[ok], z[ok]
+        far_first = np.argsort(-z, kind="stable")
+        out = np.zeros((h, w), np.float32)
+        out[uv[far_first, 1], uv[far_first, 0]] = z[far_first]  # later (nearer) writes win
+        hole = out == 0
+        farthest = cv2.dilate(out, np.ones((3, 3), np.uint8))
+        filled_nbrs = cv2.blur((~hole).astype(np.float32), (3, 3))
+        gap = hole & (filled_nbrs >= 5.0 / 9.0)
+        out[gap] = farthest[gap]
+        return out
 
 
 def depth_edges(depth: np.ndarray, rel_jump: float = 0.05) -> np.ndarray:
@@ -295,6 +343,8 @@ def estimate_depth_registration(
     seed: int = 0,
     min_gain_px: float = 0.5,
     min_gain_rel: float = 0.1,
+    baseline: bool = False,
+    baseline_range_m: float = 0.06,
 ) -> tuple[DepthRegistration, dict]:
     """Fit a DepthRegistration by aligning depth edges to colour edges (chamfer matching),
     and keep it only where it clearly beats the identity.
@@ -322,12 +372,18 @@ def estimate_depth_registration(
             no more than a constant.
         max_edge_points: per frame, a seeded random subset of depth-edge pixels.
         min_gain_px, min_gain_rel: the gate (above); 0 and 0 accept any fit.
+        baseline: also fit the colour camera's centre b (DepthRegistration): after the
+            similarity, b_x over ±``baseline_range_m`` (1 cm steps, with du re-searched, since
+            at one depth the two trade) and then b_x, b_y, s, du, dv together around the best
+            (0.25 cm, 0.5 cm, 0.0025, 1 px). On the three redkitchen windows: b_x = 3.25 /
+            3.5 / 3.5 cm, b_y = −1 / −0.5 / −0.5 cm, s = 0.900 on all, the edge cost 5-12 %
+            below the similarity's.
 
     Returns:
         (registration, info) with info = {"cost": cost of the returned map (px),
         "cost_identity": cost at the identity (px), "num_edge_points": ..., "accepted":
         whether the fitted map beat the gate, "fitted": {"scale", "du", "dv", "cost"} of the
-        fit, accepted or not}.
+        fit, accepted or not, with "bx", "by" where ``baseline``}.
     """
     if not (min_gain_px >= 0 and min_gain_rel >= 0):
         raise ValueError(
@@ -348,17 +404,18 @@ def estimate_depth_registration(
         if len(uu) > max_edge_points:
             pick = rng.choice(len(uu), max_edge_points, replace=False)
             uu, vv = uu[pick], vv[pick]
-        data.append((dt, uu.astype(np.float64) - intr.cx, vv.astype(np.float64) - intr.cy))
+        inv_z = 1.0 / np.asarray(depth, np.float64)[vv, uu]
+        data.append((dt, uu.astype(np.float64) - intr.cx, vv.astype(np.float64) - intr.cy, inv_z))
     n_pts = int(sum(len(d[1]) for d in data))
     if n_pts < 100:
         raise ValueError(f"too few depth edges ({n_pts}) to estimate a registration")
     h, w = data[0][0].shape
 
-    def cost(s: float, du: float, dv: float) -> float:
+    def cost(s: float, du: float, dv: float, bx: float = 0.0, by: float = 0.0) -> float:
         tot, cnt = 0.0, 0
-        for dt, x, y in data:
-            u = np.rint(s * x + intr.cx + du).astype(np.int64)
-            v = np.rint(s * y + intr.cy + dv).astype(np.int64)
+        for dt, x, y, inv_z in data:
+            u = np.rint(s * (x - intr.fx * bx * inv_z) + intr.cx + du).astype(np.int64)
+            v = np.rint(s * (y - intr.fy * by * inv_z) + intr.cy + dv).astype(np.int64)
             ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
             # Points that leave the image cost the truncation (no free lunch for shrinking).
             tot += float(dt[v[ok], u[ok]].sum()) + truncate_px * float((~ok).sum())
@@ -385,6 +442,10 @@ def estimate_depth_registration(
         np.arange(du0 - 4, du0 + 4 + 1e-9, 1.0),
         np.arange(dv0 - 4, dv0 + 4 + 1e-9, 1.0),
     )
+    fitted = {"scale": round(s1, 4), "du": du1, "dv": dv1, "cost": c1}
+    if baseline:
+        c1, s1, du1, dv1, bx1, by1 = _fit_baseline(cost, s1, du1, dv1, baseline_range_m)
+        fitted = {"scale": round(s1, 4), "du": du1, "dv": dv1, "bx": bx1, "by": by1, "cost": c1}
     c_id = cost(1.0, 0.0, 0.0)
     gain = c_id - c1
     accepted = bool(gain >= min_gain_px and gain >= min_gain_rel * c_id)
@@ -393,8 +454,38 @@ def estimate_depth_registration(
         "cost_identity": c_id,
         "num_edge_points": n_pts,
         "accepted": accepted,
-        "fitted": {"scale": round(s1, 4), "du": du1, "dv": dv1, "cost": c1},
+        "fitted": fitted,
     }
     if not accepted:
         return DepthRegistration(), info
-    return DepthRegistration(round(s1, 4), du1, dv1), info
+    return DepthRegistration(
+        fitted["scale"], du1, dv1, fitted.get("bx", 0.0), fitted.get("by", 0.0)
+    ), info
+
+
+def _fit_baseline(cost, s0: float, du0: float, dv0: float, range_m: float) -> tuple:
+    """Grid search of (s, du, dv, b_x, b_y) from a fitted similarity (s0, du0, dv0): b_x in
+    1 cm steps with du over ±20 px, then all five around the best -> (cost, s, du, dv, bx, by)."""
+
+    def grid(centre, half, step):
+        return centre + np.arange(-half, half + 1e-9, step)
+
+    best = (np.inf, s0, du0, dv0, 0.0, 0.0)
+    for bx in grid(0.0, range_m, 0.01):
+        for s in grid(s0, 0.01, 0.01):
+            for du in grid(du0, 20.0, 2.0):
+                for dv in grid(dv0, 4.0, 2.0):
+                    c = cost(s, du, dv, bx)
+                    if c < best[0]:
+                        best = (c, s, du, dv, bx, 0.0)
+    _, s1, du1, dv1, bx1, _ = best
+    for bx in grid(bx1, 0.01, 0.0025):
+        for by in grid(0.0, 0.01, 0.005):
+            for s in grid(s1, 0.005, 0.0025):
+                for du in grid(du1, 2.0, 1.0):
+                    for dv in grid(dv1, 2.0, 1.0):
+                        c = cost(s, du, dv, bx, by)
+                        if c < best[0]:
+                            best = (c, s, du, dv, bx, by)
+    c, s, du, dv, bx, by = best
+    return c, float(s), float(du), float(dv), round(float(bx), 5), round(float(by), 5)

@@ -255,8 +255,9 @@ def _boxes_scene(rng, h, w, reg: DepthRegistration, intr: Intrinsics):
     for _ in range(6):
         u0, v0 = rng.integers(20, w - 80), rng.integers(20, h - 70)
         bw, bh = rng.integers(25, 60), rng.integers(25, 50)
-        d[v0 : v0 + bh, u0 : u0 + bw] = rng.uniform(1.0, 2.5)
-        c = reg.depth_to_colour(np.array([[u0, v0], [u0 + bw - 1, v0 + bh - 1]]), intr)
+        z = rng.uniform(1.0, 2.5)
+        d[v0 : v0 + bh, u0 : u0 + bw] = z
+        c = reg.depth_to_colour(np.array([[u0, v0], [u0 + bw - 1, v0 + bh - 1]]), intr, [z, z])
         grey = int(rng.choice([30, 230]))  # a clear edge against the wall's 128
         cv2.rectangle(
             rgb, tuple(np.rint(c[0]).astype(int)), tuple(np.rint(c[1]).astype(int)), (grey,) * 3, -1
@@ -298,6 +299,49 @@ def test_unregistered_data_passes_the_gate():
     assert info2["fitted"] == info["fitted"]
     with pytest.raises(ValueError):
         estimate_depth_registration(list(rgbs), list(depths), intr, min_gain_rel=-1.0)
+
+
+def test_registration_with_a_baseline_shifts_by_parallax():
+    """u_c = s (u_d - c_x) + c_x + du - s f b_x / z: a near box moves further than a far one,
+    and the nearer reading wins where the two land on the same colour pixel."""
+    intr = Intrinsics(200.0, 200.0, 80.0, 60.0, 160, 120)
+    d = np.full((120, 160), 4.0, np.float32)
+    d[40:60, 40:60] = 1.0
+    d[40:60, 100:120] = 2.0
+    reg = DepthRegistration(0.9, 2.0, -1.0, bx=0.05, by=-0.02)
+    assert not reg.is_similarity and not reg.is_identity
+    dc = reg.warp_depth(d, intr)
+    for z, u0 in ((1.0, 40), (2.0, 100)):
+        corners = reg.depth_to_colour(np.array([[u0, 40.0], [u0 + 19, 59.0]]), intr, [z, z])
+        # By hand: shift -0.9 * 200 * 0.05 / z in u and +0.9 * 200 * 0.02 / z in v.
+        assert corners[0, 0] == pytest.approx(0.9 * (u0 - 80) + 80 + 2 - 9.0 / z)
+        assert corners[0, 1] == pytest.approx(0.9 * (40 - 60) + 60 - 1 + 3.6 / z)
+        ii, jj = np.nonzero(np.abs(dc - z) < 1e-6)
+        assert abs(jj.min() - corners[0, 0]) <= 1 and abs(jj.max() - corners[1, 0]) <= 1
+        assert abs(ii.min() - corners[0, 1]) <= 1 and abs(ii.max() - corners[1, 1]) <= 1
+        assert np.all(dc[ii.min() + 1 : ii.max(), jj.min() + 1 : jj.max()] == z)  # no holes
+    np.testing.assert_array_equal(reg.colour_centre, [0.05, -0.02, 0.0])
+    with pytest.raises(ValueError, match="depth of each pixel"):
+        reg.depth_to_colour(np.zeros((1, 2)), intr)
+    with pytest.raises(ValueError):
+        DepthRegistration(bx=float("nan"))
+
+
+def test_registration_baseline_is_recovered_from_edges():
+    """Boxes at 1-2.5 m seen by a colour camera 4 cm to the side: the fit with the baseline
+    free finds it, and fits the edges better than the best similarity can."""
+    h, w = 240, 320
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, w, h)
+    truth = DepthRegistration(0.9, 3.0, -2.0, bx=0.04)
+    rng = np.random.default_rng(7)
+    rgbs, depths = zip(*(_boxes_scene(rng, h, w, truth, intr) for _ in range(3)))
+    sim, sim_info = estimate_depth_registration(list(rgbs), list(depths), intr)
+    reg, info = estimate_depth_registration(list(rgbs), list(depths), intr, baseline=True)
+    assert info["accepted"], info
+    assert reg.bx == pytest.approx(0.04, abs=0.005) and abs(reg.by) <= 0.005
+    assert reg.scale == pytest.approx(0.9, abs=0.011) and reg.du == pytest.approx(3.0, abs=1.5)
+    assert info["cost"] < sim_info["cost"]
+    assert sim.is_similarity and {"bx", "by"} <= set(info["fitted"])
 
 
 def test_depth_edges_mark_the_near_side():

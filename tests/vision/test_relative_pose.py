@@ -90,6 +90,29 @@ def test_lever_arm_recovers_a_rotation_about_another_point():
     assert exact["norm_m"] < 1e-9 and exact["translation_median_m"] == 0.0
 
 
+def test_colour_camera_motion_goes_over_to_the_depth_camera():
+    """A depth camera moves by T_d; the colour camera beside it (centre at b in the depth
+    frame) sees the same points at p − b. Its motion, fitted from those points (SVD, float64),
+    taken over with b, is T_d again; with b = 0 the motion is returned as it is."""
+    rng = np.random.default_rng(4)
+    b = np.array([0.035, -0.005, 0.0])
+    R = Rotation.from_rotvec([0.05, 0.2, -0.03]).as_matrix()
+    t = np.array([0.12, -0.03, 0.2])
+    P_d = rng.uniform([-1, -1, 1], [1, 1, 3], (50, 3))
+    Q_d = P_d @ R.T + t
+    P_c, Q_c = P_d - b, Q_d - b
+    mp, mq = P_c.mean(0), Q_c.mean(0)
+    U, _, Vt = np.linalg.svd((P_c - mp).T @ (Q_c - mq))
+    Rc = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    T_c = np.eye(4)
+    T_c[:3, :3], T_c[:3, 3] = Rc, mq - Rc @ mp
+    assert np.linalg.norm(T_c[:3, 3] - t) > 5e-3  # the two cameras' motions differ
+    T_d = rp.colour_to_depth_motion(T_c, b)
+    np.testing.assert_allclose(T_d[:3, :3], R, atol=1e-9)
+    np.testing.assert_allclose(T_d[:3, 3], t, atol=1e-9)
+    assert rp.colour_to_depth_motion(T_c, np.zeros(3)) is T_c
+
+
 def test_registration_gate_on_the_real_windows(redkitchen_window):
     """Raw 7-Scenes depth is not registered to colour: the fit (s ≈ 0.9, a few px) passes the
     gate. The same frames with their depth warped by that fit are registered data: the free
@@ -107,13 +130,20 @@ def test_registration_gate_on_the_real_windows(redkitchen_window):
     reg2, info2 = estimate_depth_registration(rgbs, registered, intr_c)
     assert reg2.is_identity and not info2["accepted"], info2
     np.testing.assert_array_equal(reg2.warp_depth(registered[0], intr_c), registered[0])
+    # With the colour camera's centre free, every window finds the same camera (3.5-3.75 cm
+    # to the side, s = 0.90) and fits its edges better than the similarity.
+    regb, infob = estimate_depth_registration(
+        rgbs, [f.depth for f in frames], folder.intrinsics, baseline=True
+    )
+    assert infob["accepted"] and 0.02 < regb.bx < 0.05 and abs(regb.by) < 0.015, infob
+    assert abs(regb.scale - 0.9) < 0.01 and infob["cost"] < info["cost"]
 
 
 @pytest.mark.slow
 def test_default_beats_the_baseline_on_each_window(redkitchen_window, tmp_path):
     """The default (XFeat, gated registration, the reprojection estimator) against the plain
     SIFT baseline in the same run, full window. Measured (results/relative_pose/): rotation
-    0.50 / 0.69 / 0.65, translation 0.42 / 0.85 / 0.86 of the baseline; the issue's 0.75 holds
+    0.51 / 0.70 / 0.66, translation 0.42 / 0.85 / 0.86 of the baseline; the issue's 0.75 holds
     for rotation on every window and for translation on 300-349 only (docs/architecture.md)."""
     conf = rp.RelativePoseConf(data_dir=str(redkitchen_window), plot=False)
     m = rp.run_experiment(conf, tmp_path)

@@ -23,6 +23,9 @@ registration:
   scale: 1.0
   du: 0.0
   dv: 0.0
+  bx: 0.0
+  by: 0.0
+  baseline: false
   num_frames: 5
   min_gain_px: 0.5
   min_gain_rel: 0.1

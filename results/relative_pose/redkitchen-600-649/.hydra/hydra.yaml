@@ -131,18 +131,18 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/wt-real
+    cwd: /work/main
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/wt-real/conf
+    - path: /work/main/conf
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/wt-real/results/relative_pose/redkitchen-600-649
+    output_dir: /work/main/results/relative_pose/redkitchen-600-649
     choices:
       hydra/env: default
       hydra/callbacks: null
