@@ -25,18 +25,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
-import platform
 import sys
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_FOLDERS = [
-    ROOT.parent / "shared" / "data" / f"redkitchen-{a}-{a + 49}" for a in (300, 600, 900)
-]
+from check_reference_poses import ROOT, existing_folders, write_report
 
 
 def _medians(rp, results, refs, base_err) -> dict:
@@ -94,10 +87,8 @@ def main() -> int:
     ap.add_argument("folders", nargs="*", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "depth_baseline.json")
     args = ap.parse_args()
-    folders = args.folders or DEFAULT_FOLDERS
-    missing = [str(f) for f in folders if not f.is_dir()]
-    if missing:
-        print(f"folder(s) not found: {', '.join(missing)}", file=sys.stderr)
+    folders = existing_folders(args.folders)
+    if folders is None:
         return 2
     sys.path.insert(0, str(ROOT / "experiments"))
     import relative_pose as rp
@@ -119,17 +110,13 @@ def main() -> int:
                 f"{100 * v['translation_median_m']:.2f} cm ({v['translation_ratio']:.2f}x)",
                 flush=True,
             )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    out = {
-        "what": "the colour camera's baseline: fitted from edges, and the default estimator's "
+    write_report(
+        args.out,
+        "the colour camera's baseline: fitted from edges, and the default estimator's "
         "medians with and without it, against the folder's reference poses (ratios: to the "
         "SIFT baseline of the same run)",
-        "command": "python " + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "date": datetime.date.today().isoformat(),
-        "machine": {"processor": platform.processor(), "machine": platform.machine()},
-        "folders": rows,
-    }
-    args.out.write_text(json.dumps(out, indent=2))
+        rows,
+    )
     print(f"wrote {args.out}")
     return 0
 

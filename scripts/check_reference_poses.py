@@ -152,6 +152,30 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def existing_folders(folders: list[Path] | None) -> list[Path] | None:
+    """The folders asked for (default: the three redkitchen windows), or None, with a message
+    on stderr, if any of them is missing."""
+    folders = folders or DEFAULT_FOLDERS
+    missing = [str(f) for f in folders if not f.is_dir()]
+    if missing:
+        print(f"folder(s) not found: {', '.join(missing)}", file=sys.stderr)
+        return None
+    return folders
+
+
+def write_report(path: Path, what: str, rows: list[dict]) -> None:
+    """One JSON: what it measures, the command, date and machine, and a row per folder."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = {
+        "what": what,
+        "command": "python " + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "date": datetime.date.today().isoformat(),
+        "machine": {"processor": platform.processor(), "machine": platform.machine()},
+        "folders": rows,
+    }
+    path.write_text(json.dumps(out, indent=2))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -164,10 +188,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "reference_poses.json")
     args = ap.parse_args()
-    folders = args.folders or DEFAULT_FOLDERS
-    missing = [str(f) for f in folders if not f.is_dir()]
-    if missing:
-        print(f"folder(s) not found: {', '.join(missing)}", file=sys.stderr)
+    folders = existing_folders(args.folders)
+    if folders is None:
         return 2
     if not (args.focal_min < args.focal_max and args.focal_step > 0 and args.step >= 1):
         ap.error("need focal-min < focal-max, focal-step > 0, step >= 1")
@@ -184,16 +206,12 @@ def main() -> int:
             f"({len(r['frames_used'])} frames)",
             flush=True,
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    out = {
-        "what": "rigidity self-calibration of the depth focal length and rotation scale of a "
+    write_report(
+        args.out,
+        "rigidity self-calibration of the depth focal length and rotation scale of a "
         "3-D rigid fit against the folder's reference poses",
-        "command": "python " + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "date": datetime.date.today().isoformat(),
-        "machine": {"processor": platform.processor(), "machine": platform.machine()},
-        "folders": rows,
-    }
-    args.out.write_text(json.dumps(out, indent=2))
+        rows,
+    )
     plot(rows, args.out.with_suffix(".png"))
     print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
     return 0
