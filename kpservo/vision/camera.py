@@ -375,9 +375,9 @@ def estimate_depth_registration(
         baseline: also fit the colour camera's centre b (DepthRegistration): after the
             similarity, b_x over ±``baseline_range_m`` (1 cm steps, with du re-searched, since
             at one depth the two trade) and then b_x, b_y, s, du, dv together around the best
-            (0.25 cm, 0.5 cm, 0.0025, 1 px). On the three redkitchen windows: b_x = 3.25 /
-            3.5 / 3.5 cm, b_y = −1 / −0.5 / −0.5 cm, s = 0.900 on all, the edge cost 5-12 %
-            below the similarity's.
+            (0.25 cm, 0.5 cm, 0.0025, 1 px). On the three redkitchen windows: b_x = 3.75 /
+            3.5 / 3.5 cm, b_y = −0.5 cm, s = 0.90 on all, the edge cost 5-12 % below the
+            similarity's (``scripts/check_depth_baseline.py``).
 
     Returns:
         (registration, info) with info = {"cost": cost of the returned map (px),
