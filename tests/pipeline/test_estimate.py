@@ -55,26 +55,47 @@ def _padder(m: int):
 def test_call_k_uses_fold_in_of_the_seed_and_the_last_pose():
     """The estimator's k-th call is estimate_pose_reprojection with key fold_in(key(seed), k)
     and the last trusted pose as its second start (the key is folded inside the compiled
-    function now; the convention, and so every result, is what it was)."""
-    cfg = PoseEstimatorConfig(num_hypotheses=64, refine_iterations=4)
+    function). The settings make the result depend on the key: two hypotheses, no LM step and
+    half the matches outliers, so another key lands 1e-3 or more away; the right key agrees to
+    float32 rounding of two separately compiled programs (1e-7 measured; 1e-5 allowed). With
+    the default settings every key converges to the same optimum: the right key was 1.1e-5
+    away, another 4e-7, so that check could not tell keys apart (and failed at 1e-6)."""
+    cfg = PoseEstimatorConfig(num_hypotheses=2, refine_iterations=0, min_inliers=3)
     est = PoseEstimator(cfg, INTR, seed=3)
     prev, prev_ok = Pose(np.eye(3, dtype=np.float32), np.zeros(3, np.float32)), False
+    other_key_gap = []
     for k in range(3):
-        P0, P, uv, _, _ = _scene(k)
+        P0, P, uv, _, _ = _scene(k, outliers=0.5)
         got = est(P0, P, np.ones(len(P0), bool), uv=uv)
         pad = _padder(bucket_size(len(P0)))  # the estimator pads to its bucket; so the reference
-        ref = estimate_pose_reprojection(
-            jax.random.fold_in(jax.random.key(3), k), pad(P0), pad(uv), pad(P[:, 2]),
-            pad(np.ones(len(P0), bool)), INTR, prev, prev_ok, num_hypotheses=64,
-            threshold=cfg.threshold_m, min_inliers=cfg.min_inliers, iterations=4,
-            inlier_px=cfg.inlier_px,
-            noise=ReprojectionNoise.default(cfg.pixel_sigma_px, cfg.prior_sigma_rel, cfg.cauchy_px),
-        )  # fmt: skip
-        assert got.ok and bool(ref.ok)
-        np.testing.assert_allclose(got.R, np.asarray(ref.pose.R), atol=1e-6)
-        np.testing.assert_allclose(got.t, np.asarray(ref.pose.t), atol=1e-7)
+        noise = ReprojectionNoise.default(cfg.pixel_sigma_px, cfg.prior_sigma_rel, cfg.cauchy_px)
+        ref, other = (
+            estimate_pose_reprojection(
+                jax.random.fold_in(jax.random.key(3), k + shift),
+                pad(P0),
+                pad(uv),
+                pad(P[:, 2]),
+                pad(np.ones(len(P0), bool)),
+                INTR,
+                prev,
+                prev_ok,
+                num_hypotheses=cfg.num_hypotheses,
+                threshold=cfg.threshold_m,
+                min_inliers=cfg.min_inliers,
+                iterations=cfg.refine_iterations,
+                inlier_px=cfg.inlier_px,
+                noise=noise,
+            )  # fmt: skip
+            for shift in (0, 7)
+        )
+        assert got.ok == bool(ref.ok)
+        np.testing.assert_allclose(got.R, np.asarray(ref.pose.R), atol=1e-5)
+        np.testing.assert_allclose(got.t, np.asarray(ref.pose.t), atol=1e-5)
         np.testing.assert_array_equal(got.inliers, np.asarray(ref.inliers)[: len(P0)])
-        prev, prev_ok = Pose(got.R.astype(np.float32), got.t.astype(np.float32)), True
+        other_key_gap.append(float(np.abs(got.R - np.asarray(other.pose.R)).max()))
+        if got.ok:
+            prev, prev_ok = Pose(got.R.astype(np.float32), got.t.astype(np.float32)), True
+    assert prev_ok and min(other_key_gap) > 1e-3, other_key_gap
 
 
 def test_no_recompilation_within_a_bucket():
