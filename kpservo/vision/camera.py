@@ -272,9 +272,9 @@ class DepthRegistration:
         that the nearer surface's shift uncovered). Pixels that nothing maps to are 0."""
         if self.is_identity:
             return np.asarray(depth, np.float32)
-        h, w = depth.shape
         if not self.is_similarity:
             return self._splat(np.asarray(depth, np.float32), intr)
+        h, w = depth.shape
         uc, vc = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         ud = (uc - intr.cx - self.du) / self.scale + intr.cx
         vd = (vc - intr.cy - self.dv) / self.scale + intr.cy
@@ -459,7 +459,7 @@ def estimate_depth_registration(
     if not accepted:
         return DepthRegistration(), info
     return DepthRegistration(
-        fitted["scale"], du1, dv1, fitted.get("bx", 0.0), fitted.get("by", 0.0)
+        fitted["scale"], fitted["du"], fitted["dv"], fitted.get("bx", 0.0), fitted.get("by", 0.0)
     ), info
 
 

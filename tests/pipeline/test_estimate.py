@@ -85,7 +85,7 @@ def test_call_k_uses_fold_in_of_the_seed_and_the_last_pose():
                 iterations=cfg.refine_iterations,
                 inlier_px=cfg.inlier_px,
                 noise=noise,
-            )  # fmt: skip
+            )
             for shift in (0, 7)
         )
         assert got.ok == bool(ref.ok)
