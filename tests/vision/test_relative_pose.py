@@ -143,7 +143,7 @@ def test_registration_gate_on_the_real_windows(redkitchen_window):
 def test_default_beats_the_baseline_on_each_window(redkitchen_window, tmp_path):
     """The default (XFeat, gated registration, the reprojection estimator) against the plain
     SIFT baseline in the same run, full window. Measured (results/relative_pose/): rotation
-    0.51 / 0.70 / 0.66, translation 0.42 / 0.85 / 0.86 of the baseline; the issue's 0.75 holds
+    0.51 / 0.70 / 0.66, translation 0.42 / 0.85 / 0.86 of the baseline; the 0.75 target holds
     for rotation on every window and for translation on 300-349 only (docs/architecture.md)."""
     conf = rp.RelativePoseConf(data_dir=str(redkitchen_window), plot=False)
     m = rp.run_experiment(conf, tmp_path)
