@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import glob
 import json
 import os
-import re
 import statistics
 import tempfile
 import time
@@ -32,6 +30,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kpservo.batch import EngineConfig, make_engine, make_params  # noqa: E402
+from kpservo.batch.profiling import device_events, hlo_counts  # noqa: E402
 
 
 def _tile(tree, b: int):
@@ -41,39 +40,6 @@ def _tile(tree, b: int):
         return jax.numpy.asarray(np.concatenate([x] * reps)[:b])
 
     return jax.tree_util.tree_map(leaf, tree)
-
-
-def _device_events(log_dir: str) -> list[tuple[str, float]]:
-    """(kernel name, duration µs) of every device event in the trace under log_dir."""
-    files = glob.glob(os.path.join(log_dir, "**", "*.xplane.pb"), recursive=True)
-    if not files:
-        return []
-    from jax.profiler import ProfileData
-
-    pd = ProfileData.from_file(files[0])
-    out = []
-    for plane in pd.planes:
-        if not plane.name.startswith("/device:GPU"):
-            continue
-        for line in plane.lines:
-            # Stream lines hold kernels and copies; skip the derived summary lines.
-            if "stream" not in line.name.lower() or "xla" in line.name.lower():
-                continue
-            for ev in line.events:
-                out.append((ev.name, ev.duration_ns / 1e3))
-    return out
-
-
-def hlo_counts(text: str) -> dict:
-    entry = text
-    return {
-        "fusions": len(re.findall(r"= \S+ fusion\(", entry)),
-        "custom_calls": len(re.findall(r"custom-call\(", entry)),
-        "while_loops": len(re.findall(r" while\(", entry)),
-        "sorts": len(re.findall(r" sort\(", entry)),
-        "dots": len(re.findall(r" dot\(", entry)),
-        "conditionals": len(re.findall(r" conditional\(", entry)),
-    }
 
 
 def main(argv=None) -> int:
@@ -113,7 +79,7 @@ def main(argv=None) -> int:
             with jax.profiler.trace(d):
                 carry = eng.advance(problem, carry, args.steps)
                 jax.block_until_ready(carry)
-            events = _device_events(d)
+            events = device_events(d)
         busy = collections.defaultdict(float)
         count = collections.Counter()
         for name, us in events:

@@ -141,6 +141,8 @@ class WorldKernels:
             threshold=threshold,
             lo_iterations=cfg.ransac_lo_iterations,
             min_inliers=cfg.ransac_min_inliers,
+            scoring=cfg.scoring,
+            unroll=cfg.unroll,
         )
 
     def estimate(self, key, P0, valid0, obs, threshold, prev: Pose, prev_ok, pixel_sigma):
@@ -166,7 +168,7 @@ class WorldKernels:
             num_hypotheses=cfg.num_hypotheses, threshold=threshold,
             lo_iterations=cfg.ransac_lo_iterations, min_inliers=cfg.ransac_min_inliers,
             noise=noise, iterations=cfg.reprojection_iterations,
-            inlier_px=cfg.reprojection_inlier_px,
+            inlier_px=cfg.reprojection_inlier_px, scoring=cfg.scoring, unroll=cfg.unroll,
         )  # fmt: skip
         return res.pose, res.ok, res.num_inliers
 
@@ -242,14 +244,18 @@ class WorldKernels:
             init = (ref.state, ref.obs_state, k_loop, eye, jnp.zeros((), bool))
             return jax.lax.scan(body, init, u_seq)[1]
 
-        for _ in range(cfg.reference_passes):
+        def refine_pass(_, P0):
             # the reference depth re-measured through the poses (refine_reference_points)
             S = jnp.concatenate([jnp.where(valid0, P0[:, 2], jnp.nan)[None], sequence(P0)[4]])
             count = jnp.sum(jnp.isfinite(S), axis=0)
             z = jnp.nanmedian(jnp.where(count[None] >= 5, S, 0.0), axis=0)
             use = valid0 & (count >= 5) & jnp.isfinite(z)
             rays = P0 / jnp.where(P0[:, 2:3] > 0, P0[:, 2:3], 1.0)
-            P0 = jnp.where(use[:, None], rays * z[:, None], P0)
+            return jnp.where(use[:, None], rays * z[:, None], P0)
+
+        # A loop, not a Python for: the sequence (120 engine steps in a scan) is then one copy
+        # in the program however many passes there are (compile time).
+        P0 = jax.lax.fori_loop(0, cfg.reference_passes, refine_pass, P0)
         ref.fields["P0"] = P0
         R_k, t_k, ok_k, inl_k, _ = sequence(P0)
         # Frame 0 is the reference itself: identity, exactly.

@@ -87,6 +87,12 @@ class EngineConfig:
     # Physics substeps: "auto" = the closed-form chain step where the model allows it (the
     # T-shape does), else mjx.step; "mjx" forces mjx.step (kpservo.sim.mjx_world, PHYSICS).
     physics: str = "auto"
+    # RANSAC's hypothesis scoring (geometry.ransac.score_hypotheses): "auto" = the expanded
+    # GEMM form on CPU and the fused direct form elsewhere; "fused"/"expanded" force one.
+    scoring: str = "auto"
+    # The fixed-count loops inside a step (RANSAC's refits, the LM steps) written out (True) or
+    # kept as loops of known trip count (False): fewer kernels against a larger program.
+    unroll: bool = False
 
     def __post_init__(self) -> None:
         def bad(name, why):
@@ -111,6 +117,8 @@ class EngineConfig:
             bad("estimator", "must be 'reprojection' or 'ku'")
         if self.reference_frames < 1 or self.reference_passes < 0:
             bad("reference_frames", "need reference_frames >= 1 and reference_passes >= 0")
+        if self.scoring not in ("auto", "fused", "expanded"):
+            bad("scoring", "must be 'auto', 'fused' or 'expanded'")
         if self.physics not in ("auto", "chain", "mjx"):
             bad("physics", "must be 'auto', 'chain' or 'mjx'")
         slots = self.actuator_slots

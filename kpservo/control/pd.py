@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.control.settings import BATCH_SERVO
+from kpservo.geometry.smallmat import matvec
 
 _DEFAULTS = BATCH_SERVO  # the one home of the controller's defaults (control.settings)
 
@@ -238,7 +239,7 @@ def pd_step(
     de = jnp.where(m & state.started, -(q - state.prev_q), 0.0)
     deriv = jnp.where(state.started, params.alpha * state.deriv + (1.0 - params.alpha) * de, 0.0)
     dq = params.kp * e + params.kd * deriv
-    u = params.M_inv @ dq / params.dt
+    u = matvec(params.M_inv, dq) / params.dt  # multiply-adds: exact float32, no GEMM kernel
     u = jnp.where(m, u, 0.0)
     over = jnp.abs(u) > params.u_max
     if params.saturation == "clip":

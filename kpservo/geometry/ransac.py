@@ -242,10 +242,18 @@ def score_expanded(Rh, th, Pc, Qc, vf, tau_sq):
     return jnp.sum(jnp.minimum(jnp.maximum(r2, 0.0), tau_sq) * vf[None, :], axis=1)
 
 
-def score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq):
-    """MSAC costs (H,): ``score_expanded`` when compiled for the CPU, ``score_fused``
-    elsewhere (chosen at lowering by ``lax.platform_dependent``; equal up to float32
-    rounding, tests/geometry/test_ransac.py)."""
+SCORINGS = ("auto", "fused", "expanded")
+
+
+def score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq, scoring: str = "auto"):
+    """MSAC costs (H,). ``scoring`` (static): "fused", "expanded", or "auto" =
+    ``score_expanded`` when compiled for the CPU and ``score_fused`` elsewhere (chosen at
+    lowering by ``lax.platform_dependent``; equal up to float32 rounding,
+    tests/geometry/test_ransac.py)."""
+    if scoring == "fused":
+        return score_fused(Rh, th, Pc, Qc, vf, tau_sq)
+    if scoring == "expanded":
+        return score_expanded(Rh, th, Pc, Qc, vf, tau_sq)
     return jax.lax.platform_dependent(
         Rh, th, Pc, Qc, vf, tau_sq, cpu=score_expanded, default=score_fused
     )
@@ -272,6 +280,8 @@ def ransac_kabsch(
     min_inliers: int | jnp.ndarray = 6,
     min_sample_sine: float = 0.1,
     method: str = "horn_power",
+    scoring: str = "auto",
+    unroll: bool = False,
 ) -> RansacResult:
     """Robust rigid fit q ≈ R p + t: RANSAC over 3-point samples, MSAC score, LO refits.
 
@@ -289,6 +299,8 @@ def ransac_kabsch(
         min_sample_sine: static; minimal samples with 2·area / longest edge² below this (in
             P or Q) are rejected as near-collinear (equilateral: 0.87).
         method: Kabsch rotation solver for the refits (see ``kabsch_umeyama``).
+        scoring: static; how the hypotheses are scored (``score_hypotheses``).
+        unroll: static; the refits written out one after another (no loop in the program).
 
     Returns:
         RansacResult(pose, inliers (N,), num_inliers, rms, ok); finite in all cases.
@@ -304,6 +316,8 @@ def ransac_kabsch(
         raise ValueError(f"num_hypotheses must be ≥ 1, got {num_hypotheses}")
     if method not in METHODS:
         raise ValueError(f"unknown Kabsch method {method!r}; choose one of {METHODS}")
+    if scoring not in SCORINGS:
+        raise ValueError(f"unknown scoring {scoring!r}; choose one of {SCORINGS}")
     num_hypotheses = int(num_hypotheses)
     dtype = jnp.result_type(P.dtype, Q.dtype, jnp.float32)
     P = P.astype(dtype)
@@ -329,7 +343,7 @@ def ransac_kabsch(
     Rh, th = jax.lax.optimization_barrier((Rh, th))
 
     # MSAC score of every hypothesis (see score_hypotheses for the two forms).
-    cost = jnp.where(good, score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq), jnp.inf)
+    cost = jnp.where(good, score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq, scoring), jnp.inf)
     best = jnp.argmin(cost)
     any_good = jnp.any(good)
     R, t, best_cost = Rh[best], th[best], cost[best]
@@ -338,15 +352,23 @@ def ransac_kabsch(
     # of the current pose's inlier set ride along: a rejected refit keeps them, and refitting
     # the unchanged set gives the unchanged fit, as recomputing it from the pose would.
     _, moments = _evaluate(R, t, Pc, Qc, valid, vf, tau_sq)
-    for _ in range(int(lo_iterations) + 1):
+
+    def refit(_, carry):
+        R, t, best_cost, moments, _ = carry
         fit = kabsch_from_moments(moments, method=method)
         c_new, m_new = _evaluate(fit.pose.R, fit.pose.t, Pc, Qc, valid, vf, tau_sq)
         accept = fit.ok & (c_new <= best_cost)
         R = jnp.where(accept, fit.pose.R, R)
         t = jnp.where(accept, fit.pose.t, t)
         best_cost = jnp.where(accept, c_new, best_cost)
-        moments = jnp.where(accept, m_new, moments)
-    fit_ok = fit.ok  # the last (final) refit's inlier set is non-degenerate
+        return R, t, best_cost, jnp.where(accept, m_new, moments), fit.ok
+
+    # A loop of known trip count (one copy of the solver in the program; no host sync on GPU).
+    carry = (R, t, best_cost, moments, jnp.zeros((), bool))
+    R, t, best_cost, moments, fit_ok = jax.lax.fori_loop(
+        0, int(lo_iterations) + 1, refit, carry, unroll=bool(unroll)
+    )
+    # fit_ok: the last (final) refit's inlier set is non-degenerate
 
     R, t = jax.lax.optimization_barrier((R, t))
     r2_fin = _residuals_sq(R, t, Pc, Qc)

@@ -34,6 +34,7 @@ from kpservo._struct import pytree_dataclass
 from kpservo.geometry import so3
 from kpservo.geometry.kabsch import usable
 from kpservo.geometry.se3 import Pose
+from kpservo.geometry.smallmat import spd_solve
 
 _HIGHEST = jax.lax.Precision.HIGHEST  # GPU float32 matmuls default to TF32 (~1e-3)
 
@@ -95,24 +96,32 @@ def _chol_solve3(S: jnp.ndarray, e: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([y1, y2, y3], axis=1)
 
 
-def marquardt_step(r_of, lam, dtype) -> jnp.ndarray:
-    """One damped Gauss–Newton step δ (6,) of the residual function ``r_of(δ) -> (K,)`` at 0.
+def marquardt_solve(A: jnp.ndarray, g: jnp.ndarray, lam) -> jnp.ndarray:
+    """The damped Gauss–Newton step δ (6,) of normal equations A (6, 6) = JᵀJ, g (6,) = Jᵀr.
 
-    Jacobian by forward-mode autodiff (6 columns), normal equations at HIGHEST precision, and
     Marquardt's scaling: damp and solve where JᵀJ has a unit diagonal. One λ·mean(diag A) for
     all six mixes rad² with m²: for scenes far from 1 m it froze rotation (1e-3 m) or
-    translation (1e3 m) and the refinement stopped short (0.03 rad left at 1e-4 m). A
-    non-finite step is returned as 0 (the caller's cost test then rejects it).
+    translation (1e3 m) and the refinement stopped short (0.03 rad left at 1e-4 m). The solve
+    is the unrolled LDLᵀ of ``smallmat.spd_solve`` (no library call). A non-finite step is
+    returned as 0 (the caller's cost test then rejects it).
     """
+    dtype = A.dtype
+    diag = jnp.diagonal(A)
+    s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
+    A_s = A * s[:, None] * s[None, :] + lam * jnp.eye(6, dtype=dtype)
+    delta = s * spd_solve(A_s, -g * s)
+    return jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+
+
+def marquardt_step(r_of, lam, dtype) -> jnp.ndarray:
+    """One damped Gauss–Newton step δ (6,) of the residual function ``r_of(δ) -> (K,)`` at 0:
+    Jacobian by forward-mode autodiff (6 columns), normal equations at HIGHEST precision, then
+    ``marquardt_solve``."""
     zero = jnp.zeros(6, dtype)
     r, J = r_of(zero), jax.jacfwd(r_of)(zero)  # (K,), (K, 6)
     A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
     g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
-    diag = jnp.diagonal(A)
-    s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
-    A_s = A * s[:, None] * s[None, :]
-    delta = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
-    return jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+    return marquardt_solve(A, g, lam)
 
 
 def refine_pose_ray_aware(

@@ -28,10 +28,11 @@ from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import so3
 from kpservo.geometry.kabsch import usable
 from kpservo.geometry.pinhole import back_project_points, project_points
-from kpservo.geometry.refine import marquardt_step
+from kpservo.geometry.refine import marquardt_solve
 from kpservo.geometry.se3 import Pose
+from kpservo.geometry.smallmat import matmul as smallmat_matmul
+from kpservo.geometry.smallmat import matvec, rows_times, sym3_eigvalsh
 
-_HIGHEST = jax.lax.Precision.HIGHEST
 _MIN_Z_M = 1e-3  # a moved point nearer than this (or behind the camera) counts as unused
 PRIOR_FROM_RESIDUAL = 2.0  # depth prior σ = this × the KU fit's 3-D residual RMS (see below)
 
@@ -80,11 +81,6 @@ class ReprojectionResult:
     iterations: int = static_field(default=10)
 
 
-def _cauchy_weight(r_norm: jnp.ndarray, delta: jnp.ndarray) -> jnp.ndarray:
-    """IRLS weight of the Cauchy kernel ρ(r) = δ²/2 log(1 + r²/δ²): 1/(1 + r²/δ²)."""
-    return 1.0 / (1.0 + (r_norm / delta) ** 2)
-
-
 def refine_pose_reprojection(
     P_ref: jnp.ndarray,
     uv: jnp.ndarray,
@@ -97,6 +93,7 @@ def refine_pose_reprojection(
     iterations: int = 10,
     damping: float = 1e-3,
     min_points: int = 4,
+    unroll: bool = False,
 ) -> ReprojectionResult:
     """Refine the pose that maps reference points into the current camera, from pixels.
 
@@ -113,6 +110,8 @@ def refine_pose_reprojection(
         damping: initial Levenberg term on the scaled normal matrix (÷3.3 after a step that
             lowers the cost, ×10 after one that does not).
         min_points: fewest used correspondences for ``ok`` (4: the minimum of planar PnP).
+        unroll: static; the steps written out one after another in the program (no loop:
+            more to compile, fewer kernels on GPU) instead of a loop of known trip count.
 
     Returns:
         ReprojectionResult; finite on every input (the first start where nothing is usable).
@@ -146,57 +145,101 @@ def refine_pose_reprojection(
     inv_sz = jnp.where(has_z, 1.0 / (noise.depth_sigma_rel * z), 0.0)
     inv_px = 1.0 / noise.sigma_px
     delta_h = noise.huber_px * inv_px
+    inv_d2 = 1.0 / (delta_h * delta_h)
+    use_f = use.astype(dtype)
+    # The centroid of the moved used points is R p̄ + t (moving is affine): no pass over the
+    # points per iteration for it. Zero when nothing is used, as the sum over no points was.
+    n_use = jnp.sum(use_f)
+    p_bar = jnp.sum(P * use_f[:, None], axis=0) / jnp.maximum(n_use, 1.0)
+    t_share = jnp.where(n_use > 0, 1.0, 0.0)
 
-    def moved(R, t):
-        return jnp.matmul(P, R.T, precision=_HIGHEST) + t
+    def centroid(R, t):
+        return matvec(R, p_bar) + t * t_share
 
-    def residuals(R, t, w_use):
-        """(N, 3): whitened [pixel u, pixel v, depth]; zero where unused or not in front."""
-        X = moved(R, t)
+    def evaluate(R, t):
+        """One pass over the points at (R, t): the cost and the normal
+        equations (A (6, 6), g (6,)) of the left update about the centroid c, with the IRLS
+        weights of this pose (the Cauchy kernel's √w on the pixel rows and the depth row).
+
+        Residual rows of a point, whitened: r_u = (fx X/Z + cx − u)/σ_px, r_v likewise,
+        r_z = (Z − z)/σ_z. With x' = exp(δω)(x − c) + c + δν, ∂x'/∂δω = −[x − c]×,
+        ∂x'/∂δν = I, so a row with gradient g wrt X has Jacobian [(x − c) × g; g]: the
+        analytic form of what forward-mode autodiff gave, in one fused reduction.
+        """
+        X = rows_times(P, R) + t
         front = X[:, 2] > _MIN_Z_M
-        zs = jnp.where(front, X[:, 2], 1.0)
-        r_px = (project_points(X, fx, fy, cx, cy, z=zs) - uv) * inv_px
-        r_z = (X[:, 2] - z) * inv_sz
-        w = w_use * front
-        return jnp.concatenate([r_px, r_z[:, None]], axis=1) * w[:, None]
+        inv_z = 1.0 / jnp.where(front, X[:, 2], 1.0)
+        w = use_f * front
+        eu = (fx * X[:, 0] * inv_z + cx - uv[:, 0]) * inv_px
+        ev = (fy * X[:, 1] * inv_z + cy - uv[:, 1]) * inv_px
+        ez = (X[:, 2] - z) * inv_sz
+        ru, rv, rz = eu * w, ev * w, ez * w
+        r2 = ru * ru + rv * rv
+        rho = 0.5 * delta_h**2 * jnp.log1p(r2 * inv_d2)
+        cost = jnp.sum(rho + 0.5 * rz * rz)
+        a = jnp.sqrt(1.0 / (1.0 + r2 * inv_d2)) * use_f * front  # √(Cauchy IRLS weight)
+        ru, rv, rz = eu * a, ev * a, ez * a
+        y = X - centroid(R, t)
+        y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+        au, bu = a * inv_px * fx * inv_z, -a * inv_px * fx * X[:, 0] * inv_z * inv_z
+        av, bv = a * inv_px * fy * inv_z, -a * inv_px * fy * X[:, 1] * inv_z * inv_z
+        gz = a * inv_sz
+        # J rows [(y × g); g] for g = (au, 0, bu), (0, av, bv), (0, 0, gz); None = 0.
+        rows = (
+            ((y1 * bu, y2 * au - y0 * bu, -y1 * au, au, None, bu), ru),
+            ((y1 * bv - y2 * av, -y0 * bv, y0 * av, None, av, bv), rv),
+            ((y1 * gz, -y0 * gz, None, None, None, gz), rz),
+        )
 
-    def robust_weights(R, t):
-        r = residuals(R, t, use.astype(dtype))
-        return jnp.sqrt(_cauchy_weight(jnp.linalg.norm(r[:, :2], axis=1), delta_h)) * use
+        def acc(terms):
+            out = jnp.zeros_like(y0)
+            for x in terms:
+                out = out if x is None else out + x
+            return out
 
-    def cost_of(R, t):
-        r = residuals(R, t, use.astype(dtype))
-        rn = jnp.linalg.norm(r[:, :2], axis=1)
-        rho = 0.5 * delta_h**2 * jnp.log1p((rn / delta_h) ** 2)
-        return jnp.sum(rho + 0.5 * r[:, 2] ** 2)
+        def prod(a_, b_):
+            return None if a_ is None or b_ is None else a_ * b_
+
+        ij = [(i, j) for i in range(6) for j in range(i, 6)]
+        # One sum per entry (not a stack then a sum: XLA would write the (27, N) stack out);
+        # sibling reductions over the same points become one multi-output fusion.
+        at = {(i, j): jnp.sum(acc([prod(J[i], J[j]) for J, _ in rows])) for i, j in ij}
+        g = jnp.stack([jnp.sum(acc([prod(J[i], r) for J, r in rows])) for i in range(6)])
+        A = jnp.stack([jnp.stack([at[min(i, j), max(i, j)] for j in range(6)]) for i in range(6)])
+        return cost, A, g
+
+    def perturbed(R, t, d):
+        dR = so3.exp(d[:3])
+        c = centroid(R, t)
+        return smallmat_matmul(dR, R), matvec(dR, t - c) + c + d[3:]
 
     def refine_one(R0, t0):
-        def perturbed(R, t, c, d):
-            dR = so3.exp(d[:3])
-            return jnp.matmul(dR, R, precision=_HIGHEST), jnp.matmul(
-                dR, t - c, precision=_HIGHEST
-            ) + c + d[3:]
-
         def step(_, carry):
-            R, t, lam, cost = carry
-            w_rob = robust_weights(R, t)
-            c = jnp.sum(moved(R, t) * use[:, None], 0) / jnp.maximum(jnp.sum(use), 1)
-
-            def r_of(d):
-                return residuals(*perturbed(R, t, c, d), w_rob).reshape(-1)
-
-            d = marquardt_step(r_of, lam, dtype)
-            R_new, t_new = perturbed(R, t, c, d)
-            cost_new = cost_of(R_new, t_new)
+            R, t, lam, cost, A, g = carry
+            d = marquardt_solve(A, g, lam)
+            R_new, t_new = perturbed(R, t, d)
+            cost_new, A_new, g_new = evaluate(R_new, t_new)
             better = jnp.isfinite(cost_new) & (cost_new < cost)
-            R = jnp.where(better, R_new, R)
-            t = jnp.where(better, t_new, t)
+            pick = lambda new, old: jnp.where(better, new, old)
             lam = jnp.where(better, lam * 0.3, lam * 10.0)
-            return R, t, lam, jnp.where(better, cost_new, cost)
+            return (
+                pick(R_new, R),
+                pick(t_new, t),
+                lam,
+                pick(cost_new, cost),
+                pick(A_new, A),
+                pick(g_new, g),
+            )
 
-        R0, t0 = R0.astype(dtype), t0.astype(dtype)
-        carry = (R0, t0, jnp.asarray(damping, dtype), cost_of(R0, t0))
-        R, t, _, cost = jax.lax.fori_loop(0, int(iterations), step, carry)
+        # A fixed number of steps (a loop of known trip count: no host sync on GPU). Each step
+        # is one pass over the points at the candidate, giving its cost and, if it is kept,
+        # the next step's normal equations; a rejected candidate leaves (A, g), as recomputing
+        # them at the unchanged pose would.
+        R, t = R0.astype(dtype), t0.astype(dtype)
+        carry = (R, t, jnp.asarray(damping, dtype), *evaluate(R, t))
+        R, t, _, cost, _, _ = jax.lax.fori_loop(
+            0, int(iterations), step, carry, unroll=bool(unroll)
+        )
         return R, t, cost
 
     Rs, ts, costs = jax.vmap(refine_one)(starts.R, starts.t)
@@ -206,7 +249,7 @@ def refine_pose_reprojection(
     finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t)) & jnp.isfinite(cost)
     R = jnp.where(finite, R, starts.R[0].astype(dtype))
     t = jnp.where(finite, t, starts.t[0].astype(dtype))
-    X = moved(R, t)
+    X = rows_times(P, R) + t
     front = use & (X[:, 2] > _MIN_Z_M)
     r_px = (project_points(X, fx, fy, cx, cy, z=jnp.where(front, X[:, 2], 1.0)) - uv) * front[
         :, None
@@ -278,6 +321,8 @@ def estimate_pose_reprojection(
     iterations: int = 8,
     inlier_px: float | jnp.ndarray = 3.0,
     require_depth: bool = True,
+    scoring: str = "auto",
+    unroll: bool = False,
 ) -> ReprojectionEstimate:
     """Pose of the current frame from reference 3D points and current keypoints.
 
@@ -304,6 +349,8 @@ def estimate_pose_reprojection(
         noise: the fit's noise model (``ReprojectionNoise.default()``).
         iterations: Levenberg–Marquardt steps of each fit (static).
         inlier_px: reprojection residual below which a correspondence is an inlier, pixels.
+        scoring: RANSAC-KU's hypothesis scoring (``ransac.score_hypotheses``), static.
+        unroll: static; the fixed-count loops (RANSAC's refits, the LM steps) written out.
         require_depth: ``ok`` also needs RANSAC-KU's verdict (a depth consensus). With False,
             a pixel-only fit started from ``prev`` counts when no depth is left; the loops keep
             True, so that a frame without depth holds the robot rather than steering it on a
@@ -338,7 +385,7 @@ def estimate_pose_reprojection(
 
     ku = ransac_kabsch(
         key, Pc, Q, has_z, num_hypotheses=num_hypotheses, threshold=threshold,
-        lo_iterations=lo_iterations, min_inliers=min_inliers,
+        lo_iterations=lo_iterations, min_inliers=min_inliers, scoring=scoring, unroll=unroll,
     )  # fmt: skip
     if prev is None:
         prev, prev_ok = ku.pose, False
@@ -370,11 +417,11 @@ def estimate_pose_reprojection(
         noise.depth_sigma_rel,
     )  # fmt: skip
     noise = ReprojectionNoise(noise.sigma_px, sigma_rel.astype(dtype), noise.huber_px)
-    fit = dict(noise=noise, iterations=iterations, min_points=4)
+    fit = dict(noise=noise, iterations=iterations, min_points=4, unroll=unroll)
     r1 = refine_pose_reprojection(Pc, uvc, zc, use1, intr, starts, **fit)
 
     def residual_px(T: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:
-        X = jnp.matmul(Pc, T.R.T, precision=_HIGHEST) + T.t
+        X = rows_times(Pc, T.R) + T.t
         front = X[:, 2] > _MIN_Z_M
         uv_hat = project_points(X, fx, fy, cx, cy, z=jnp.where(front, X[:, 2], 1.0))
         return jnp.linalg.norm(uv_hat - uvc, axis=1), front
@@ -393,7 +440,9 @@ def estimate_pose_reprojection(
     wi = inl.astype(dtype)
     mu = jnp.sum(wi[:, None] * Pc, 0) / jnp.maximum(jnp.sum(wi), 1.0)
     D = (Pc - mu) * wi[:, None]
-    lam = jnp.linalg.eigvalsh(D.T @ D / jnp.maximum(jnp.sum(wi), 1.0))  # ascending
+    inv_w = 1.0 / jnp.maximum(jnp.sum(wi), 1.0)
+    cov = [[jnp.sum(D[:, a] * D[:, b]) * inv_w for b in range(3)] for a in range(3)]
+    lam = sym3_eigvalsh(jnp.stack([jnp.stack(row) for row in cov]))  # ascending
     spread = (lam[1] > 1e-4 * lam[2]) & (lam[2] > 1e-12)
     ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4)) & spread
     if require_depth:
@@ -404,7 +453,7 @@ def estimate_pose_reprojection(
     w = inl.astype(dtype)
     rms_px = jnp.sqrt(jnp.sum(w * r**2) / jnp.maximum(jnp.sum(w), 1.0))
     wz = w * has_z
-    d3 = jnp.sum((Q - (jnp.matmul(Pc, R.T, precision=_HIGHEST) + t)) ** 2, axis=1)
+    d3 = jnp.sum((Q - (rows_times(Pc, R) + t)) ** 2, axis=1)
     rms_m = jnp.sqrt(jnp.sum(wz * d3) / jnp.maximum(jnp.sum(wz), 1.0))
     return ReprojectionEstimate(
         Pose(R, t), inl, jnp.where(ok, num, 0), jnp.where(ok, rms_px, 0.0),

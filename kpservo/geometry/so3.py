@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kpservo.geometry import smallmat
+
 # Below this θ², exp/log use Taylor series: float32 has ~7 digits, so sin θ/θ etc. lose all
 # precision to cancellation well before θ² = 1e-6.
 _SMALL_THETA_SQ = 1e-6
@@ -26,13 +28,11 @@ _SMALL_THETA_SQ = 1e-6
 # 1 − cos θ ≥ 1.5) instead of the skew part (whose conditioning goes like 1/sin θ → ∞ at π).
 _NEAR_PI_COS = -0.5
 
-# Every product here is spelled with precision=HIGHEST: on GPUs JAX runs float32 matmuls (and
-# batched dots under vmap) in TF32 by default, ~1e-3 relative error, i.e. ~1 mm at 1 m.
-_HIGHEST = jax.lax.Precision.HIGHEST
-
 
 def _mm(a, b):
-    return jnp.matmul(a, b, precision=_HIGHEST)
+    # 3×3 products as multiply-adds: exact float32 (a GPU dot would default to TF32, ~1e-3
+    # relative, ~1 mm at 1 m) and fused into the caller instead of a batched GEMM under vmap.
+    return smallmat.matmul(a, b)
 
 
 def _dot(a, b):

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import Pose, so3
+from kpservo.geometry.smallmat import matvec
 
 # Noise floors: the RMS amplitude of the centred samples along one principal direction below
 # which it counts as noise. Translation 5 mm: between KU pose noise (≈ 1 mm per axis on
@@ -118,14 +119,14 @@ class ConfigSpace:
     def displacement(self, R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
         """``τ = t + (R − I) pivot``: R (3, 3), t (3,) metres -> (3,) metres."""
         assert R.shape == (3, 3) and t.shape == (3,), (R.shape, t.shape)
-        return t + R @ self.pivot - self.pivot
+        return t + matvec(R, self.pivot) - self.pivot
 
     def to_config(self, R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
         """The paper's ``q = f(R, t)``. R: (3, 3), t: (3,) metres -> q (6,) = [q_t (m); q_r (rad)],
         zeros where inactive."""
         assert R.shape == (3, 3) and t.shape == (3,), (R.shape, t.shape)
-        q_t = self.axes_t.T @ self.displacement(R, t)
-        q_r = self.axes_r.T @ so3.log(R)
+        q_t = matvec(self.axes_t.T, self.displacement(R, t))
+        q_r = matvec(self.axes_r.T, so3.log(R))
         return jnp.where(self.mask, jnp.concatenate([q_t, q_r]), 0.0)
 
     def to_configs(self, R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:

@@ -37,6 +37,8 @@ from kpservo._struct import pytree_dataclass
 from kpservo.geometry import so3
 from kpservo.geometry.pinhole import project_points
 from kpservo.geometry.se3 import Pose, inverse_np
+from kpservo.geometry.smallmat import matmul as matmul3
+from kpservo.geometry.smallmat import matvec as matvec3
 from kpservo.sim import tshape
 from kpservo.sim.camera import camera_pose_in_plane
 
@@ -67,23 +69,6 @@ class MJXState:
 # --------------------------------------------------------------------------------------------
 # Pure JAX kinematics (single instance)
 # --------------------------------------------------------------------------------------------
-
-
-def matmul3(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
-    """A (..., m, k) @ B (..., k, n) for small k, as k broadcast multiply-adds: exact float32
-    (no TF32 dot on GPU) and elementwise, so XLA fuses it instead of launching a tiny GEMM."""
-    out = A[..., :, 0, None] * B[..., None, 0, :]
-    for k in range(1, A.shape[-1]):
-        out = out + A[..., :, k, None] * B[..., None, k, :]
-    return out
-
-
-def matvec3(A: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
-    """A (..., m, k) @ x (..., k) as k multiply-adds (see ``matmul3``)."""
-    out = A[..., :, 0] * x[..., None, 0]
-    for k in range(1, A.shape[-1]):
-        out = out + A[..., :, k] * x[..., None, k]
-    return out
 
 
 def body_pose_plane_jax(q: jnp.ndarray, hinge_xy: jnp.ndarray) -> Pose:

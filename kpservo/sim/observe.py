@@ -40,6 +40,7 @@ import jax.numpy as jnp
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry.pinhole import back_project_points, project_points
 from kpservo.geometry.se3 import Pose
+from kpservo.geometry.smallmat import rows_times
 from kpservo.rgbd import Intrinsics
 
 
@@ -145,6 +146,11 @@ def intrinsics_array(intr: Intrinsics | jnp.ndarray) -> jnp.ndarray:
     return intr
 
 
+def _dot3(a, b):
+    # a·b over the leading axis of size 3 as multiply-adds (a (3, ...) against b (3,)).
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def inside_t(xy: jnp.ndarray, scene: SceneGeometry) -> jnp.ndarray:
     """xy: (..., 2) body-frame points, metres -> (...,) bool, inside the T outline."""
     bw, bh = scene.bar_size[0], scene.bar_size[1]
@@ -163,12 +169,12 @@ def scene_depth(
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
     d = jnp.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, jnp.ones_like(uv[:, 0])], axis=1)
     n = T_cam_B.R[:, 2]  # plane normal in the camera frame
-    nd = d @ n
+    nd = d[:, 0] * n[0] + d[:, 1] * n[1] + d[:, 2] * n[2]
     safe_nd = jnp.where(jnp.abs(nd) > 1e-9, nd, 1.0)
     top_point = T_cam_B.R[:, 2] * scene.thickness + T_cam_B.t
-    z_top = jnp.where(jnp.abs(nd) > 1e-9, (n @ top_point) / safe_nd, -1.0)
-    z_bg = jnp.where(jnp.abs(nd) > 1e-9, (n @ T_cam_B.t) / safe_nd, -1.0)
-    hit_top_B = (d * z_top[:, None] - T_cam_B.t) @ T_cam_B.R  # R^T (X - t)
+    z_top = jnp.where(jnp.abs(nd) > 1e-9, _dot3(n, top_point) / safe_nd, -1.0)
+    z_bg = jnp.where(jnp.abs(nd) > 1e-9, _dot3(n, T_cam_B.t) / safe_nd, -1.0)
+    hit_top_B = rows_times(d * z_top[:, None] - T_cam_B.t, T_cam_B.R.T)  # R^T (X - t)
     on_top = (z_top > 0) & inside_t(hit_top_B[:, :2], scene)
     z = jnp.where(on_top, z_top, z_bg)
     return jnp.where(z > 0, z, 0.0)
@@ -180,7 +186,9 @@ def _correlated_field(key: jax.Array, uv: jnp.ndarray, length_px, num: int) -> j
     kw, kb = jax.random.split(key)
     w = jax.random.normal(kw, (num, 2)) / length_px
     b = jax.random.uniform(kb, (num,), maxval=2 * jnp.pi)
-    return jnp.sqrt(2.0 / num) * jnp.sum(jnp.cos(uv @ w.T + b), axis=1)
+    # (N, K) phases as two multiply-adds (a (N, 2) x (2, K) dot would be its own kernel).
+    phase = uv[:, 0:1] * w[:, 0] + uv[:, 1:2] * w[:, 1] + b
+    return jnp.sqrt(2.0 / num) * jnp.sum(jnp.cos(phase), axis=1)
 
 
 def observe(
@@ -220,7 +228,7 @@ def observe(
     k_dst = jax.random.fold_in(k_dcor, 1)  # the stereo frame field (keeps the 8 keys above)
 
     # 1. Projection and geometric visibility.
-    pc = body_points.astype(jnp.float32) @ T_cam_B.R.T + T_cam_B.t
+    pc = rows_times(body_points.astype(jnp.float32), T_cam_B.R) + T_cam_B.t
     z_true = pc[:, 2]
     z_safe = jnp.where(z_true > 1e-6, z_true, 1.0)
     uv_true = project_points(pc, fx, fy, cx, cy, z=z_safe)
@@ -230,7 +238,7 @@ def observe(
         & (uv_true[:, 1] >= -0.5)
         & (uv_true[:, 1] <= height - 0.5)
     )
-    facing = (pc @ T_cam_B.R[:, 2]) < 0  # the top-face normal points toward the camera
+    facing = _dot3(pc.T, T_cam_B.R[:, 2]) < 0  # the top-face normal points toward the camera
     geometric = (z_true > 1e-6) & in_image & facing
 
     # 2.-3. Occlusion bursts (persistent Markov chain) and i.i.d. dropouts.

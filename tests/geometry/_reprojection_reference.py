@@ -1,0 +1,453 @@
+"""TODAY'S (before the GPU-step issue) reprojection fit, kept verbatim as the reference the
+closed-form one is tested against (tests/geometry/test_reprojection.py): Jacobians by
+``jax.jacfwd``, the damped normal equations by ``jnp.linalg.solve``, a ``fori_loop`` of
+Levenberg–Marquardt steps, ``eigvalsh`` for the spread test. Only ``marquardt_step`` is copied
+in beside it (from kpservo/geometry/refine.py of the same commit).
+
+Original docstring follows.
+
+Pose from 2D–3D correspondences: Gauss–Newton on the reprojection error, depth as a weak prior.
+
+A stereo camera's depth is the weakest part of a back-projected point: its error is correlated
+over a few pixels and largely static, so two frames' back-projections disagree by more than
+their pixels do. Here the reference 3D points ``p_i`` (e.g. I_0's depth averaged over still
+frames) are moved by the pose and projected into the current image, and the cost is
+
+    Σ_i w_i [ ρ(‖π(R p_i + t) − uv_i‖ / σ_px) + ((R p_i + t)_z − z_i)² / (σ_rel z_i)² ]
+
+with ρ the Cauchy kernel on the pixel term (redescending: a gross outlier that RANSAC let
+through loses its pull, where under Huber it keeps a bounded one) and the current depth z_i
+(where valid) as a weak prior that only keeps the pose from sliding along the rays of a
+near-planar point set. Levenberg–Marquardt with
+Marquardt's diagonal scaling, a fixed number of steps (static), updated on the left about the
+centroid of the moved points, Jacobians by forward-mode autodiff (6 columns). Planar PnP has two
+nearby minima near fronto-parallel views, so several starts (e.g. the previous frame's pose and
+the RANSAC-KU pose) are refined and the one of lowest cost is kept.
+(Reprojection-error pose refinement: Hartley & Zisserman, Multiple View Geometry, Sec. 7.2;
+robust kernels by IRLS: Zhang, "Parameter estimation techniques", IVC 15(1), 1997.)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from kpservo._struct import pytree_dataclass, static_field
+from kpservo.geometry import so3
+from kpservo.geometry.kabsch import usable
+from kpservo.geometry.pinhole import back_project_points, project_points
+from kpservo.geometry.se3 import Pose
+
+_HIGHEST = jax.lax.Precision.HIGHEST
+_MIN_Z_M = 1e-3  # a moved point nearer than this (or behind the camera) counts as unused
+PRIOR_FROM_RESIDUAL = 2.0  # depth prior σ = this × the KU fit's 3-D residual RMS (see below)
+
+
+@pytree_dataclass
+class ReprojectionNoise:
+    """Noise model of the fit (plain values; vmap over worlds if they differ).
+
+    Attributes:
+        sigma_px: () pixel noise of the keypoints, pixels.
+        depth_sigma_rel: () σ of the depth prior relative to z (e.g. 0.03 = 3 % of z): weak on
+            purpose, larger than the sensor's per-frame noise, so the pixels decide.
+        huber_px: () scale δ of the Cauchy kernel on the pixel residual, pixels (inf = plain
+            least squares): residuals well under δ count fully, far beyond it hardly at all.
+    """
+
+    sigma_px: jnp.ndarray
+    depth_sigma_rel: jnp.ndarray
+    huber_px: jnp.ndarray
+
+    @staticmethod
+    def default(sigma_px=0.5, depth_sigma_rel=0.03, huber_px=2.0) -> ReprojectionNoise:
+        return ReprojectionNoise(
+            jnp.float32(sigma_px), jnp.float32(depth_sigma_rel), jnp.float32(huber_px)
+        )
+
+
+@pytree_dataclass
+class ReprojectionResult:
+    """Attributes:
+    pose: the refined Pose (reference points -> current camera frame).
+    rms_px: () RMS pixel residual over the used points at the returned pose.
+    cost: () the final cost (whitened, robust).
+    num_used: () int32, points used (valid, in front of the camera at the start).
+    start: () int32, index of the start that won.
+    ok: () bool, at least ``min_points`` used and everything finite.
+    iterations: static number of LM steps per start.
+    """
+
+    pose: Pose
+    rms_px: jnp.ndarray
+    cost: jnp.ndarray
+    num_used: jnp.ndarray
+    start: jnp.ndarray
+    ok: jnp.ndarray
+    iterations: int = static_field(default=10)
+
+
+def marquardt_step(r_of, lam, dtype) -> jnp.ndarray:
+    """One damped Gauss–Newton step δ (6,) of the residual function ``r_of(δ) -> (K,)`` at 0.
+
+    Jacobian by forward-mode autodiff (6 columns), normal equations at HIGHEST precision, and
+    Marquardt's scaling: damp and solve where JᵀJ has a unit diagonal. One λ·mean(diag A) for
+    all six mixes rad² with m²: for scenes far from 1 m it froze rotation (1e-3 m) or
+    translation (1e3 m) and the refinement stopped short (0.03 rad left at 1e-4 m). A
+    non-finite step is returned as 0 (the caller's cost test then rejects it).
+    """
+    zero = jnp.zeros(6, dtype)
+    r, J = r_of(zero), jax.jacfwd(r_of)(zero)  # (K,), (K, 6)
+    A = jnp.einsum("ki,kj->ij", J, J, precision=_HIGHEST)
+    g = jnp.einsum("ki,k->i", J, r, precision=_HIGHEST)
+    diag = jnp.diagonal(A)
+    s = jax.lax.rsqrt(jnp.maximum(diag, 1e-12 * jnp.max(diag) + 1e-30))
+    A_s = A * s[:, None] * s[None, :]
+    delta = s * jnp.linalg.solve(A_s + lam * jnp.eye(6, dtype=dtype), -g * s)
+    return jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+
+
+def _cauchy_weight(r_norm: jnp.ndarray, delta: jnp.ndarray) -> jnp.ndarray:
+    """IRLS weight of the Cauchy kernel ρ(r) = δ²/2 log(1 + r²/δ²): 1/(1 + r²/δ²)."""
+    return 1.0 / (1.0 + (r_norm / delta) ** 2)
+
+
+def refine_pose_reprojection(
+    P_ref: jnp.ndarray,
+    uv: jnp.ndarray,
+    z: jnp.ndarray,
+    valid: jnp.ndarray,
+    intr: jnp.ndarray,
+    starts: Pose,
+    *,
+    noise: ReprojectionNoise | None = None,
+    iterations: int = 10,
+    damping: float = 1e-3,
+    min_points: int = 4,
+) -> ReprojectionResult:
+    """Refine the pose that maps reference points into the current camera, from pixels.
+
+    Args:
+        P_ref: (N, 3) float, metres: reference 3D points (camera frame of the reference).
+        uv: (N, 2) float, pixels: their keypoints in the current image.
+        z: (N,) float, metres: current depth at ``uv`` (0 or NaN = no reading: no prior there).
+        valid: (N,) bool: correspondences to use (e.g. RANSAC inliers); invalid rows may hold
+            NaN.
+        intr: (4,) float ``[fx, fy, cx, cy]`` pixels (``Intrinsics.as_array()``).
+        starts: Pose with a leading axis (K, 3, 3) / (K, 3): the starting poses (K ≥ 1).
+        noise: ``ReprojectionNoise`` (default ``ReprojectionNoise.default()``).
+        iterations: static number of Levenberg–Marquardt steps per start.
+        damping: initial Levenberg term on the scaled normal matrix (÷3.3 after a step that
+            lowers the cost, ×10 after one that does not).
+        min_points: fewest used correspondences for ``ok`` (4: the minimum of planar PnP).
+
+    Returns:
+        ReprojectionResult; finite on every input (the first start where nothing is usable).
+    """
+    P_ref, uv, z = jnp.asarray(P_ref), jnp.asarray(uv), jnp.asarray(z)
+    n = P_ref.shape[0]
+    if P_ref.shape != (n, 3) or uv.shape != (n, 2) or z.shape != (n,):
+        raise ValueError(
+            f"P_ref must be (N, 3), uv (N, 2), z (N,); got {P_ref.shape}, {uv.shape}, {z.shape}"
+        )
+    valid = jnp.asarray(valid)
+    if valid.shape != (n,):
+        raise ValueError(f"valid must be ({n},), got {valid.shape}")
+    if (
+        starts.R.ndim != 3
+        or starts.R.shape[1:] != (3, 3)
+        or starts.t.shape != (starts.R.shape[0], 3)
+    ):
+        raise ValueError(f"starts must be a Pose of (K, 3, 3) / (K, 3), got {starts.R.shape}")
+    noise = ReprojectionNoise.default() if noise is None else noise
+    dtype = jnp.result_type(P_ref.dtype, uv.dtype, jnp.float32)
+    intr = jnp.asarray(intr, dtype)
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+
+    uv3 = jnp.concatenate([uv, jnp.ones((n, 1), uv.dtype)], axis=1)  # for the finiteness check
+    use = usable(valid.astype(dtype), P_ref, uv3)
+    P = jnp.where(use[:, None], P_ref.astype(dtype), jnp.array([0.0, 0.0, 1.0], dtype))
+    uv = jnp.where(use[:, None], uv.astype(dtype), jnp.array([cx, cy], dtype))
+    has_z = use & jnp.isfinite(z) & (z > 0)
+    z = jnp.where(has_z, z.astype(dtype), 1.0)
+    inv_sz = jnp.where(has_z, 1.0 / (noise.depth_sigma_rel * z), 0.0)
+    inv_px = 1.0 / noise.sigma_px
+    delta_h = noise.huber_px * inv_px
+
+    def moved(R, t):
+        return jnp.matmul(P, R.T, precision=_HIGHEST) + t
+
+    def residuals(R, t, w_use):
+        """(N, 3): whitened [pixel u, pixel v, depth]; zero where unused or not in front."""
+        X = moved(R, t)
+        front = X[:, 2] > _MIN_Z_M
+        zs = jnp.where(front, X[:, 2], 1.0)
+        r_px = (project_points(X, fx, fy, cx, cy, z=zs) - uv) * inv_px
+        r_z = (X[:, 2] - z) * inv_sz
+        w = w_use * front
+        return jnp.concatenate([r_px, r_z[:, None]], axis=1) * w[:, None]
+
+    def robust_weights(R, t):
+        r = residuals(R, t, use.astype(dtype))
+        return jnp.sqrt(_cauchy_weight(jnp.linalg.norm(r[:, :2], axis=1), delta_h)) * use
+
+    def cost_of(R, t):
+        r = residuals(R, t, use.astype(dtype))
+        rn = jnp.linalg.norm(r[:, :2], axis=1)
+        rho = 0.5 * delta_h**2 * jnp.log1p((rn / delta_h) ** 2)
+        return jnp.sum(rho + 0.5 * r[:, 2] ** 2)
+
+    def refine_one(R0, t0):
+        def perturbed(R, t, c, d):
+            dR = so3.exp(d[:3])
+            return jnp.matmul(dR, R, precision=_HIGHEST), jnp.matmul(
+                dR, t - c, precision=_HIGHEST
+            ) + c + d[3:]
+
+        def step(_, carry):
+            R, t, lam, cost = carry
+            w_rob = robust_weights(R, t)
+            c = jnp.sum(moved(R, t) * use[:, None], 0) / jnp.maximum(jnp.sum(use), 1)
+
+            def r_of(d):
+                return residuals(*perturbed(R, t, c, d), w_rob).reshape(-1)
+
+            d = marquardt_step(r_of, lam, dtype)
+            R_new, t_new = perturbed(R, t, c, d)
+            cost_new = cost_of(R_new, t_new)
+            better = jnp.isfinite(cost_new) & (cost_new < cost)
+            R = jnp.where(better, R_new, R)
+            t = jnp.where(better, t_new, t)
+            lam = jnp.where(better, lam * 0.3, lam * 10.0)
+            return R, t, lam, jnp.where(better, cost_new, cost)
+
+        R0, t0 = R0.astype(dtype), t0.astype(dtype)
+        carry = (R0, t0, jnp.asarray(damping, dtype), cost_of(R0, t0))
+        R, t, _, cost = jax.lax.fori_loop(0, int(iterations), step, carry)
+        return R, t, cost
+
+    Rs, ts, costs = jax.vmap(refine_one)(starts.R, starts.t)
+    costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+    k = jnp.argmin(costs)
+    R, t, cost = Rs[k], ts[k], costs[k]
+    finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t)) & jnp.isfinite(cost)
+    R = jnp.where(finite, R, starts.R[0].astype(dtype))
+    t = jnp.where(finite, t, starts.t[0].astype(dtype))
+    X = moved(R, t)
+    front = use & (X[:, 2] > _MIN_Z_M)
+    r_px = (project_points(X, fx, fy, cx, cy, z=jnp.where(front, X[:, 2], 1.0)) - uv) * front[
+        :, None
+    ]
+    num_used = jnp.sum(front).astype(jnp.int32)
+    rms = jnp.sqrt(jnp.sum(r_px * r_px) / jnp.maximum(num_used, 1))
+    ok = finite & (num_used >= min_points)
+    return ReprojectionResult(
+        Pose(R, t),
+        jnp.where(ok, rms, jnp.inf).astype(dtype),
+        jnp.where(finite, cost, jnp.inf).astype(dtype),
+        num_used,
+        k.astype(jnp.int32),
+        ok,
+        iterations=int(iterations),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The estimator: RANSAC-KU for inliers and a start, then the reprojection fit
+# ---------------------------------------------------------------------------------------------
+
+
+@pytree_dataclass
+class ReprojectionEstimate:
+    """Result of ``estimate_pose_reprojection`` for one frame.
+
+    Attributes:
+        pose: Pose mapping reference points into the current camera (p_k = R p_0 + t); the
+            identity when ``ok`` is False.
+        inliers: (N,) bool, correspondences whose reprojection residual at ``pose`` is below
+            ``inlier_px`` (all False when ``ok`` is False).
+        num_inliers: () int32.
+        rms_px: () RMS pixel residual over the inliers (0 when not ok).
+        rms_m: () RMS 3-D residual ‖R p + t − q‖ over the inliers that have depth, metres.
+        ku_pose: the RANSAC-KU pose (the 3-D fit), for comparison.
+        ku_ok: () bool, RANSAC-KU's own verdict.
+        start: () int32, the start that won the first fit (0 = RANSAC-KU, 1 = ``prev``).
+        ok: () bool, at least ``min_inliers`` inliers that are not (nearly) collinear,
+            everything finite, and (``require_depth``) RANSAC-KU ok.
+    """
+
+    pose: Pose
+    inliers: jnp.ndarray
+    num_inliers: jnp.ndarray
+    rms_px: jnp.ndarray
+    rms_m: jnp.ndarray
+    ku_pose: Pose
+    ku_ok: jnp.ndarray
+    start: jnp.ndarray
+    ok: jnp.ndarray
+
+
+def estimate_pose_reprojection(
+    key: jax.Array,
+    P_ref: jnp.ndarray,
+    uv: jnp.ndarray,
+    z: jnp.ndarray,
+    valid: jnp.ndarray,
+    intr: jnp.ndarray,
+    prev: Pose | None = None,
+    prev_ok: jnp.ndarray | bool = False,
+    *,
+    num_hypotheses: int = 256,
+    threshold: float | jnp.ndarray = 0.02,
+    lo_iterations: int = 2,
+    min_inliers: int = 8,
+    noise: ReprojectionNoise | None = None,
+    iterations: int = 8,
+    inlier_px: float | jnp.ndarray = 3.0,
+    require_depth: bool = True,
+) -> ReprojectionEstimate:
+    """Pose of the current frame from reference 3D points and current keypoints.
+
+    1. RANSAC-KU (``ransac_kabsch``) between ``P_ref`` and the current back-projections
+       (``uv`` at depth ``z``, where there is a reading): inliers and a first pose;
+    2. ``refine_pose_reprojection`` on those inliers (all valid points if RANSAC failed)
+       started from the KU pose and from ``prev`` (the last frame's pose, where ``prev_ok``),
+       keeping the better (planar PnP has two nearby minima near fronto-parallel); the depth
+       prior's σ follows the KU fit's 3-D residual (``PRIOR_FROM_RESIDUAL`` times it, within
+       [0.1 %, ``noise.depth_sigma_rel``] of z): clean depth keeps its weight, poor depth
+       loses it;
+    3. inliers anew, in the image: every valid correspondence (with or without a depth
+       reading) whose reprojection residual is below ``inlier_px``; the fit once more on them.
+
+    Args:
+        key: PRNG key of RANSAC.
+        P_ref: (N, 3) reference points, metres (e.g. I_0's depth averaged over still frames).
+        uv: (N, 2) current keypoints, pixels. z: (N,) current depth at ``uv``, metres
+            (0/NaN = none). valid: (N,) bool, tracked correspondences.
+        intr: (4,) ``[fx, fy, cx, cy]``.
+        prev, prev_ok: an extra start and whether to use it.
+        num_hypotheses, threshold, lo_iterations: RANSAC-KU's (static H; threshold in metres).
+        min_inliers: fewest final inliers for ``ok``.
+        noise: the fit's noise model (``ReprojectionNoise.default()``).
+        iterations: Levenberg–Marquardt steps of each fit (static).
+        inlier_px: reprojection residual below which a correspondence is an inlier, pixels.
+        require_depth: ``ok`` also needs RANSAC-KU's verdict (a depth consensus). With False,
+            a pixel-only fit started from ``prev`` counts when no depth is left; the loops keep
+            True, so that a frame without depth holds the robot rather than steering it on a
+            planar PnP that only its start pins down.
+
+    Returns:
+        ReprojectionEstimate; finite on every input.
+    """
+    from kpservo.geometry.ransac import ransac_kabsch
+
+    P_ref, uv, z = jnp.asarray(P_ref), jnp.asarray(uv), jnp.asarray(z)
+    valid = jnp.asarray(valid, bool)
+    n = P_ref.shape[0]
+    if P_ref.shape != (n, 3) or uv.shape != (n, 2) or z.shape != (n,) or valid.shape != (n,):
+        raise ValueError(
+            "P_ref must be (N, 3), uv (N, 2), z (N,), valid (N,); got "
+            f"{P_ref.shape}, {uv.shape}, {z.shape}, {valid.shape}"
+        )
+    dtype = jnp.result_type(P_ref.dtype, uv.dtype, jnp.float32)
+    intr = jnp.asarray(intr, dtype)[:4]
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    noise = ReprojectionNoise.default() if noise is None else noise
+    finite = (
+        jnp.all(jnp.isfinite(P_ref), 1) & jnp.all(jnp.isfinite(uv), 1) & (P_ref[:, 2] > _MIN_Z_M)
+    )
+    valid = valid & finite
+    has_z = valid & jnp.isfinite(z) & (z > 0)
+    zc = jnp.where(has_z, z, 0.0).astype(dtype)
+    uvc = jnp.where(valid[:, None], uv, 0.0).astype(dtype)
+    Pc = jnp.where(valid[:, None], P_ref, 0.0).astype(dtype)
+    Q = back_project_points(uvc, zc, fx, fy, cx, cy)
+
+    ku = ransac_kabsch(
+        key, Pc, Q, has_z, num_hypotheses=num_hypotheses, threshold=threshold,
+        lo_iterations=lo_iterations, min_inliers=min_inliers,
+    )  # fmt: skip
+    if prev is None:
+        prev, prev_ok = ku.pose, False
+    prev_ok = (
+        jnp.asarray(prev_ok, bool) & jnp.all(jnp.isfinite(prev.R)) & jnp.all(jnp.isfinite(prev.t))
+    )
+    second = Pose(
+        jnp.where(prev_ok, jnp.asarray(prev.R, dtype), ku.pose.R.astype(dtype)),
+        jnp.where(prev_ok, jnp.asarray(prev.t, dtype), ku.pose.t.astype(dtype)),
+    )
+    starts = Pose(
+        jnp.stack([ku.pose.R.astype(dtype), second.R]),
+        jnp.stack([ku.pose.t.astype(dtype), second.t]),
+    )
+    use1 = jnp.where(ku.ok, ku.inliers & has_z, valid)
+    # The depth prior trusts the current depth as much as it deserves: the KU fit's 3-D
+    # residual is what the two frames' depth errors make of ‖X − q‖ (mostly along the rays),
+    # so it sets the prior's σ (twice it: the errors are correlated and partly static), between
+    # 0.1 % and ``noise.depth_sigma_rel`` (the weakest) of z.
+    w_in = (ku.inliers & has_z).astype(dtype)
+    z_mean = jnp.sum(w_in * zc) / jnp.maximum(jnp.sum(w_in), 1.0)
+    sigma_rel = jnp.where(
+        ku.ok,
+        jnp.clip(
+            PRIOR_FROM_RESIDUAL * ku.rms / jnp.maximum(z_mean, _MIN_Z_M),
+            1e-3,
+            noise.depth_sigma_rel,
+        ),
+        noise.depth_sigma_rel,
+    )  # fmt: skip
+    noise = ReprojectionNoise(noise.sigma_px, sigma_rel.astype(dtype), noise.huber_px)
+    fit = dict(noise=noise, iterations=iterations, min_points=4)
+    r1 = refine_pose_reprojection(Pc, uvc, zc, use1, intr, starts, **fit)
+
+    def residual_px(T: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:
+        X = jnp.matmul(Pc, T.R.T, precision=_HIGHEST) + T.t
+        front = X[:, 2] > _MIN_Z_M
+        uv_hat = project_points(X, fx, fy, cx, cy, z=jnp.where(front, X[:, 2], 1.0))
+        return jnp.linalg.norm(uv_hat - uvc, axis=1), front
+
+    r, front = residual_px(r1.pose)
+    inl = valid & front & (r < inlier_px)
+    r2 = refine_pose_reprojection(
+        Pc, uvc, zc, inl, intr, Pose(r1.pose.R[None], r1.pose.t[None]), **fit
+    )
+    r, front = residual_px(r2.pose)
+    inl = valid & front & (r < inlier_px)
+    num = jnp.sum(inl).astype(jnp.int32)
+    # A pose needs inliers that span at least a line's worth more than a point: the second
+    # principal spread of the inlier reference points must be a noticeable share of the first
+    # (coincident or collinear sets leave the rotation about their line free).
+    wi = inl.astype(dtype)
+    mu = jnp.sum(wi[:, None] * Pc, 0) / jnp.maximum(jnp.sum(wi), 1.0)
+    D = (Pc - mu) * wi[:, None]
+    lam = jnp.linalg.eigvalsh(D.T @ D / jnp.maximum(jnp.sum(wi), 1.0))  # ascending
+    spread = (lam[1] > 1e-4 * lam[2]) & (lam[2] > 1e-12)
+    ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4)) & spread
+    if require_depth:
+        ok = ok & ku.ok
+    R = jnp.where(ok, r2.pose.R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(ok, r2.pose.t, jnp.zeros(3, dtype))
+    inl = inl & ok
+    w = inl.astype(dtype)
+    rms_px = jnp.sqrt(jnp.sum(w * r**2) / jnp.maximum(jnp.sum(w), 1.0))
+    wz = w * has_z
+    d3 = jnp.sum((Q - (jnp.matmul(Pc, R.T, precision=_HIGHEST) + t)) ** 2, axis=1)
+    rms_m = jnp.sqrt(jnp.sum(wz * d3) / jnp.maximum(jnp.sum(wz), 1.0))
+    return ReprojectionEstimate(
+        Pose(R, t), inl, jnp.where(ok, num, 0), jnp.where(ok, rms_px, 0.0),
+        jnp.where(ok, rms_m, 0.0), ku.pose, ku.ok, r1.start, ok,
+    )  # fmt: skip
+
+
+def ray_depth_samples(P_k, R, t, rays):
+    """Reference-ray depths of one frame's points, mapped back by that frame's pose.
+
+    P_k: (N, 3) points of frame k; (R, t): its pose (p_k = R p_0 + t); rays: (N, 3) the
+    reference points' rays scaled to unit z (p_0 / z_0). X = Rᵀ (p_k − t) is frame k's reading
+    of body point i in the reference camera; its parameter along ray i, s = X·r / r·r, is a
+    z-depth sample of the reference point (``pipeline.identification.refine_reference_points``).
+    NumPy in, NumPy out (float64); JAX in, JAX out. -> (N,) metres.
+    """
+    xp = jnp if isinstance(P_k, jax.Array) or isinstance(R, jax.Array) else __import__("numpy")
+    X = (P_k - t) @ R  # row-wise Rᵀ (p − t)
+    return xp.sum(X * rays, axis=-1) / xp.sum(rays * rays, axis=-1)
