@@ -15,18 +15,27 @@ import dataclasses
 
 import numpy as np
 
+from kpservo.lens import Distortion, distort_points, undistort_points
+
 DEPTH_SCALE_M = 0.001  # one uint16 depth count = 1 mm (OAK-D, 7-Scenes, our recordings)
 MAX_DEPTH_M = 65.535  # the largest uint16 millimetre value; farther is stored as 0 (no reading)
 
 
 @dataclasses.dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics (no distortion).
+    """Camera intrinsics: the pinhole K and the lens (``kpservo.lens``; none by default).
+
+    Pixels ``(u, v)`` of images and keypoints are raw: what the camera records, through its
+    lens. ``undistort_points`` turns them into the ideal pinhole pixels of the same rays (same
+    K), which is what back-projection and the pinhole pose fits use; ``distort_points`` goes
+    back. With no distortion both return their input, and every path is today's pinhole.
 
     Attributes:
         fx, fy: focal lengths, pixels.
         cx, cy: principal point, pixels (pixel centres at integers).
         width, height: image size, pixels.
+        distortion: the lens model and its OpenCV-order coefficients (``Distortion``; a dict
+            of its fields, as ``dataclasses.asdict`` and JSON give it, or None is taken too).
     """
 
     fx: float
@@ -35,12 +44,33 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+    distortion: Distortion = Distortion()
 
     def __post_init__(self) -> None:
         if not (self.fx > 0 and self.fy > 0):
             raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if not (self.width > 0 and self.height > 0):
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
+        if not isinstance(self.distortion, Distortion):
+            object.__setattr__(self, "distortion", Distortion.coerce(self.distortion))
+
+    @property
+    def is_pinhole(self) -> bool:
+        """True when there is no lens distortion."""
+        return self.distortion.is_identity
+
+    def pinhole(self) -> Intrinsics:
+        """The same K without the lens model."""
+        return dataclasses.replace(self, distortion=Distortion())
+
+    def undistort_points(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) raw pixels -> (N, 2) float64 ideal pinhole pixels (same K); NaN where the lens
+        has no ray (``kpservo.lens.undistort_points``)."""
+        return undistort_points(uv, self)
+
+    def distort_points(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) ideal pinhole pixels -> (N, 2) float64 raw pixels (``kpservo.lens``)."""
+        return distort_points(uv, self)
 
     @property
     def K(self) -> np.ndarray:
@@ -50,20 +80,26 @@ class Intrinsics:
         )
 
     @staticmethod
-    def from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
+    def from_K(
+        K: np.ndarray, width: int, height: int, distortion: Distortion | None = None
+    ) -> Intrinsics:
+        """From a (3, 3) camera matrix (its skew is ignored), the image size and the lens."""
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K must be 3x3, got {K.shape}")
         return Intrinsics(
-            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height)
-        )
+            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height),
+            Distortion.coerce(distortion),
+        )  # fmt: skip
 
     def as_array(self) -> np.ndarray:
-        """(4,) float32 ``[fx, fy, cx, cy]`` for jitted code."""
+        """(4,) float32 ``[fx, fy, cx, cy]`` for jitted code: the pinhole K only, so pixels fed
+        with it must be undistorted ones (``undistort_points``)."""
         return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float32)
 
     def scaled(self, width: int, height: int) -> Intrinsics:
-        """Intrinsics of the same camera resized to ``width × height`` (centres at integers)."""
+        """Intrinsics of the same camera resized to ``width × height`` (centres at integers).
+        The lens coefficients act on normalised coordinates, so they stay as they are."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(
             self.fx * sx,
@@ -72,6 +108,7 @@ class Intrinsics:
             (self.cy + 0.5) * sy - 0.5,
             int(width),
             int(height),
+            self.distortion,
         )
 
 
