@@ -176,7 +176,7 @@ def main() -> None:
         refine_iterations=args.refine_iterations,
     )  # fmt: skip
     default_cfg = dataclasses.replace(PoseEstimatorConfig(), refine=args.refine)
-    estimators = [PoseEstimator(c, intr.as_array(), seed=args.seed) for c in (est_cfg, default_cfg)]
+    estimators = [PoseEstimator(c, intr, seed=args.seed) for c in (est_cfg, default_cfg)]
     estimator = estimators[0]
     rng = np.random.default_rng(args.seed)
 

@@ -25,6 +25,7 @@ from kpservo.geometry import Pose, ransac_kabsch
 from kpservo.geometry.ransac import DEFAULT_THRESHOLD_M
 from kpservo.geometry.refine import RayNoise, refine_pose_ray_aware
 from kpservo.geometry.reprojection import ReprojectionNoise, estimate_pose_reprojection
+from kpservo.rgbd import Intrinsics
 
 REFINE_MODES = ("reprojection", "ray", "none")
 
@@ -194,14 +195,28 @@ class PoseEstimator:
     With ``refine="reprojection"`` the estimator keeps the last trusted pose as a second start
     of the next call (``reset`` forgets it; ``prev=`` overrides it for one call).
 
+    The pixel fit is a pinhole fit (``geometry.reprojection`` with K only). Given the camera's
+    ``Intrinsics`` with a lens model, the estimator undistorts the keypoints ``uv`` it is
+    handed (raw pixels, as tracked) into the pinhole pixels of the same rays before the fit,
+    so the residual compares undistorted points; the 3-D points must then come from
+    ``vision.camera.frame_points`` / ``back_project`` with the same intrinsics (undistorted
+    rays). A (4,) array, or intrinsics without distortion, is the pinhole as before.
+
     Args:
         cfg: PoseEstimatorConfig.
-        intrinsics: (4,) [fx, fy, cx, cy] of the camera the points come from.
+        intrinsics: the camera the points come from: ``Intrinsics`` (its lens is used), or a
+            (4,) [fx, fy, cx, cy] array (pinhole).
         seed: base of the per-call JAX keys (call k uses fold_in(seed, k): reproducible).
     """
 
-    def __init__(self, cfg: PoseEstimatorConfig, intrinsics: np.ndarray, seed: int = 0) -> None:
+    def __init__(
+        self, cfg: PoseEstimatorConfig, intrinsics: Intrinsics | np.ndarray, seed: int = 0
+    ) -> None:
         self.cfg = cfg
+        lens = isinstance(intrinsics, Intrinsics) and not intrinsics.is_pinhole
+        self.lens: Intrinsics | None = intrinsics if lens else None
+        if isinstance(intrinsics, Intrinsics):
+            intrinsics = intrinsics.as_array()
         self.intr = jnp.asarray(intrinsics, jnp.float32)
         self._key = jax.random.key(seed)
         self._calls = 0
@@ -225,7 +240,8 @@ class PoseEstimator:
         Args:
             P0: (N, 3) reference points, metres. P: (N, 3) current back-projected points.
             valid: (N,) bool, rows of P0 and P to use.
-            uv: (N, 2) current keypoints, pixels ("reprojection"; default: P projected).
+            uv: (N, 2) current keypoints, raw pixels ("reprojection"; undistorted here when
+                the estimator has a lens model; default: P projected with the pinhole K).
             seen: (N,) bool, keypoints tracked in the current frame, with or without a depth
                 reading ("reprojection": those without take part in the pixel fit; default
                 ``valid``).
@@ -254,6 +270,10 @@ class PoseEstimator:
             fx, fy, cx, cy = (float(x) for x in np.asarray(self.intr)[:4])
             Ps = np.where(valid[:, None], P, np.float32([0.0, 0.0, 1.0]))
             uv = np.stack([fx * Ps[:, 0] / Ps[:, 2] + cx, fy * Ps[:, 1] / Ps[:, 2] + cy], 1)
+        elif self.lens is not None:
+            if np.shape(uv) != (n, 2):
+                raise ValueError(f"uv must be ({n}, 2), got {np.shape(uv)}")
+            uv = self.lens.undistort_points(uv)  # NaN (no ray) leaves ``seen`` below
         uv = np.asarray(uv, np.float32)
         if uv.shape != (n, 2):
             raise ValueError(f"uv must be ({n}, 2), got {uv.shape}")

@@ -463,7 +463,7 @@ def identify_from_frames(
     for k, f in enumerate(frames):
         P[k], valid[k] = frame_points(f, moving.tracks[k], **cfg.depth.kwargs())
     valid &= moving.visible
-    est = PoseEstimator(cfg.estimator, frames[0].intrinsics.as_array(), seed=cfg.seed)
+    est = PoseEstimator(cfg.estimator, frames[0].intrinsics, seed=cfg.seed)
     seen = moving.visible & valid[0][None]
     ests = est.batch(P[0], P, valid & valid[0][None], uv=moving.tracks, seen=seen)
     for _ in range(cfg.reference_passes):

@@ -167,9 +167,7 @@ class Servo:
         self.ident = ident
         self.cfg = cfg = cfg or ServoConfig()
         self.matcher = make_matcher(cfg.matcher)
-        self.estimator = PoseEstimator(
-            cfg.estimator, ident.reference.intrinsics.as_array(), seed=cfg.seed
-        )
+        self.estimator = PoseEstimator(cfg.estimator, ident.reference.intrinsics, seed=cfg.seed)
         self._ref_features = self.matcher.detect(ident.reference.rgb, ident.body_mask)
         self._ref_depth_kw = cfg.depth.kwargs()
 

@@ -1,6 +1,10 @@
-"""Pinhole camera at pixel level: projection, back-projection, depth sampling, registration.
+"""The camera at pixel level: projection, back-projection, depth sampling, registration.
 
-The frame types (``Intrinsics``, ``RGBDFrame``, ``SourceTimeout``) live in ``kpservo.rgbd``.
+The frame types (``Intrinsics``, ``RGBDFrame``, ``SourceTimeout``) live in ``kpservo.rgbd``,
+the lens model in ``kpservo.lens``. Pixels here are raw (as the camera records them, through
+its lens); the depth image is registered to the raw colour grid, so depth is read at the raw
+pixel and the 3-D point is the undistorted ray times that depth. Without distortion this is
+the pinhole, bit for bit.
 
 Camera frame is OpenCV's: x right, y down, z forward. Pixels ``(u, v)`` = (column, row) with
 pixel centres at integers. Depth is float32 metres; 0 or NaN means no reading.
@@ -18,20 +22,26 @@ from kpservo.rgbd import Intrinsics, RGBDFrame
 
 
 def project(points: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """points: (N, 3) metres, camera frame -> (N, 2) pixels (u, v). z must be > 0."""
+    """points: (N, 3) metres, camera frame -> (N, 2) raw pixels (u, v), through the lens of
+    ``intr`` (none: the pinhole). z must be > 0."""
     points = np.asarray(points, dtype=np.float64)
-    return project_points(points, intr.fx, intr.fy, intr.cx, intr.cy)
+    uv = project_points(points, intr.fx, intr.fy, intr.cx, intr.cy)
+    return uv if intr.is_pinhole else intr.distort_points(uv)
 
 
 def back_project(
     uv: np.ndarray, depth: np.ndarray, intr: Intrinsics
 ) -> tuple[np.ndarray, np.ndarray]:
-    """uv: (N, 2) pixels, depth: (N,) metres -> (points (N, 3) float32, valid (N,) bool).
+    """uv: (N, 2) raw pixels, depth: (N,) metres (z, read at those raw pixels) -> (points
+    (N, 3) float32, valid (N,) bool): the undistorted ray of each pixel scaled to z.
 
-    Invalid where depth is 0, NaN, inf or negative; invalid points are returned as 0.
+    Invalid where depth is 0, NaN, inf or negative, or where the lens has no ray for the
+    pixel; invalid points are returned as 0.
     """
     uv = np.asarray(uv, dtype=np.float64)
     z = np.asarray(depth, dtype=np.float64)
+    if not intr.is_pinhole:
+        uv = intr.undistort_points(uv)
     valid = np.isfinite(z) & (z > 0) & np.all(np.isfinite(uv), axis=1)
     zs = np.where(valid, z, 0.0)
     u = np.where(valid, uv[:, 0], 0.0)
@@ -178,7 +188,8 @@ def frame_points(
 ) -> tuple[np.ndarray, np.ndarray]:
     """3-D points at keypoints of one RGB-D frame.
 
-    uv: (N, 2) pixels; ``sample_kwargs`` go to :func:`sample_depth`.
+    uv: (N, 2) raw pixels; depth is read there (``sample_kwargs`` go to :func:`sample_depth`)
+    and the point is the undistorted ray times it (:func:`back_project`).
     Returns (points (N, 3) float32 metres in the camera frame, valid (N,) bool); invalid
     points are 0.
     """

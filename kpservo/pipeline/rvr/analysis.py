@@ -223,7 +223,7 @@ def analyse_sequence(
     for k, f in enumerate(frames):
         P[k], valid[k] = frame_points(f, uv[k], **cfg.depth.kwargs())
     valid &= vis & valid[0][None]
-    est = PoseEstimator(cfg.estimator, intr.as_array(), seed=cfg.seed)
+    est = PoseEstimator(cfg.estimator, intr, seed=cfg.seed)
     ests = est.batch(P[0], P, valid)
     R = np.stack([e.R for e in ests])
     t = np.stack([e.t for e in ests])

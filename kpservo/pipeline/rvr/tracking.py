@@ -130,9 +130,7 @@ class PoseTracker:
         self.ident = ident
         self.cfg = cfg = cfg or TrackingConfig()
         self.reid = Reidentifier(cfg.matcher, ident.reference.rgb, ident.body_mask)
-        self.estimator = PoseEstimator(
-            cfg.estimator, ident.reference.intrinsics.as_array(), seed=cfg.seed
-        )
+        self.estimator = PoseEstimator(cfg.estimator, ident.reference.intrinsics, seed=cfg.seed)
         self._depth_kw = cfg.depth.kwargs()
         self._tracker = None
         self._P0: np.ndarray | None = None
