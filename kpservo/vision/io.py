@@ -3,11 +3,20 @@
 Layout (e.g. ``../shared/data/redkitchen-300-349``)::
 
     camera-intrinsics.txt        3×3 K (whitespace separated)
-    frame-NNNNNN.color.jpg|png   RGB, 8 bit
-    frame-NNNNNN.depth.png       uint16 depth, ``raw × depth_scale`` = metres, 0 = no reading
+    camera-distortion.txt        the colour lens, one row (optional; none = pinhole), below
+    frame-NNNNNN.color.jpg|png   RGB, 8 bit, raw (as the lens recorded it)
+    frame-NNNNNN.depth.png       uint16 depth, ``raw × depth_scale`` = metres, 0 = no reading,
+                                 registered to the raw colour grid, same size as the colour
     frame-NNNNNN.pose.txt        4×4 camera-to-world pose (optional)
 
-Every failure names the path and the reason.
+``camera-distortion.txt`` is one row of whitespace-separated numbers in OpenCV's order,
+optionally led by the model's name (``kpservo.lens.LENS_MODELS``):
+
+    k1 k2 p1 p2 [k3 [k4 k5 k6]]                  Brown–Conrady: 4, 5 or 8 values
+    brown_conrady k1 k2 p1 p2 [k3 [k4 k5 k6]]    the same, named
+    fisheye k1 k2 k3 k4                          OpenCV's fisheye model: 4 values
+
+Lines starting with ``#`` are comments. Every failure names the path and the reason.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kpservo.lens import LENS_MODELS, Distortion
 from kpservo.rgbd import Intrinsics, RGBDFrame, mm_to_depth
 
 _FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(jpg|jpeg|png)$")
@@ -68,6 +78,57 @@ def read_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     return m
 
 
+def read_distortion(path: str | Path) -> Distortion:
+    """A ``camera-distortion.txt`` (module docstring) -> Distortion. Raises FileNotFoundError /
+    ValueError naming the path, the model and the count when the values do not fit."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"distortion file not found: {path}")
+    rows = [
+        line.split()
+        for line in path.read_text(encoding="utf-8", errors="replace").splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
+    if len(rows) != 1:
+        raise ValueError(f"{path}: expected one row of distortion coefficients, got {len(rows)}")
+    tokens = rows[0]
+    model = "brown_conrady"
+    if tokens and tokens[0].lower() in LENS_MODELS:
+        model, tokens = tokens[0].lower(), tokens[1:]
+    try:
+        coeffs = tuple(float(t) for t in tokens)
+    except ValueError as e:
+        raise ValueError(
+            f"{path}: not a number among the coefficients {tokens} (a leading model name must "
+            f"be one of {LENS_MODELS})"
+        ) from e
+    sizes = {"brown_conrady": (4, 5, 8), "fisheye": (4,)}[model]
+    if len(coeffs) not in sizes:
+        raise ValueError(
+            f"{path}: the {model} model takes {' or '.join(map(str, sizes))} coefficients "
+            f"(OpenCV order), got {len(coeffs)}"
+        )
+    try:
+        return Distortion(model, coeffs)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
+
+
+def check_intrinsics_fit(intr: Intrinsics, width: int, height: int, what: str) -> None:
+    """Refuse intrinsics that do not belong to a ``width × height`` image: another size, or a
+    principal point outside the image. ``what`` names the file (or field) in the message."""
+    if (intr.width, intr.height) != (width, height):
+        raise ValueError(
+            f"{what}: intrinsics for {intr.width}x{intr.height}, but the image read is "
+            f"{width}x{height}"
+        )
+    if not (-0.5 <= intr.cx <= width - 0.5 and -0.5 <= intr.cy <= height - 0.5):
+        raise ValueError(
+            f"{what}: principal point (cx, cy) = ({intr.cx:g}, {intr.cy:g}) lies outside the "
+            f"{width}x{height} image"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class RGBDFolder:
     """An RGB-D sequence on disk; frames are read lazily.
@@ -75,7 +136,8 @@ class RGBDFolder:
     Attributes:
         root: the folder.
         ids: (T,) frame numbers in ascending order (the NNNNNN of the file names).
-        intrinsics: colour camera intrinsics (image size from the first colour image).
+        intrinsics: colour camera intrinsics (image size from the first colour image; the lens
+            from ``camera-distortion.txt`` when there is one).
         depth_scale: metres per raw depth unit.
         poses_c2w: (T, 4, 4) float64 camera-to-world poses, or None when the folder has none.
     """
@@ -106,10 +168,16 @@ class RGBDFolder:
         fid = self.ids[k]
         rgb = read_rgb(self.color_path(fid))
         depth = read_depth(self.depth_path(fid), self.depth_scale)
+        h, w = rgb.shape[:2]
+        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
+            raise ValueError(
+                f"{self.color_path(fid)}: {w}x{h}, but the folder's intrinsics are for "
+                f"{self.intrinsics.width}x{self.intrinsics.height} (its first colour image)"
+            )
         if depth.shape != rgb.shape[:2]:
             raise ValueError(
-                f"depth {depth.shape} and colour {rgb.shape[:2]} sizes differ for frame {fid} "
-                f"in {self.root}"
+                f"{self.depth_path(fid)}: depth {depth.shape[1]}x{depth.shape[0]} differs from "
+                f"the colour image's {w}x{h} (frame {fid})"
             )
         return RGBDFrame(rgb, depth, self.intrinsics, timestamp=float(k), index=k)
 
@@ -162,8 +230,15 @@ def read_rgbd_folder(
             f"within first={first}, last={last}"
         )
     K = read_matrix(root / "camera-intrinsics.txt", (3, 3))
+    dist_path = root / "camera-distortion.txt"
+    dist = read_distortion(dist_path) if dist_path.exists() else None
     first_rgb = read_rgb(root / f"frame-{ids[0]:06d}.color.{ext[ids[0]]}")
-    intr = Intrinsics.from_K(K, first_rgb.shape[1], first_rgb.shape[0])
+    h, w = first_rgb.shape[:2]
+    try:
+        intr = Intrinsics.from_K(K, w, h, dist)
+    except ValueError as e:
+        raise ValueError(f"{root / 'camera-intrinsics.txt'}: {e}") from e
+    check_intrinsics_fit(intr, w, h, str(root / "camera-intrinsics.txt"))
     pose_paths = [root / f"frame-{i:06d}.pose.txt" for i in ids]
     missing = [p for p in pose_paths if not p.is_file()]
     if missing and require_poses:
