@@ -9,8 +9,15 @@ arrives as uint16 millimetres and is returned as float32 metres (0 = no reading)
 
 Intrinsics: from the device's factory calibration for CAM_A at W×H
 (``CalibrationHandler.getCameraIntrinsics(CAM_A, W, H, keepAspectRatio=True)``, which models
-the same centre crop). The colour stream is not undistorted here; the OAK-D Pro's colour lens
-distortion is small at this resolution, and the pipeline's pinhole model ignores it.
+the same centre crop), and its lens: ``getDistortionModel(CAM_A)`` (``CameraModel.Perspective``
+→ Brown–Conrady, ``CameraModel.Fisheye`` → fisheye; any other model is refused) and
+``getDistortionCoefficients(CAM_A)`` (14 values in OpenCV's order; the first 8, or 4 for the
+fisheye, are kept: the thin-prism and tilt terms are not modelled and a warning says when they
+are not 0). The coefficients act on normalised coordinates, so the crop and the scaling to W×H
+leave them as they are. The colour stream is not undistorted on the device (v3 undistorts an
+output only when asked, ``enableUndistortion``): keypoints are raw pixels, and the pipeline
+undistorts them (``kpservo.lens``). Assumed, not checked here without a device: the depth that
+``setDepthAlign(CAM_A)`` produces lies on that raw colour grid.
 
 Timestamps: ``ImgFrame.getTimestamp()`` (device time synchronised to the host's steady
 clock), in seconds.
@@ -29,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from kpservo.lens import Distortion
 from kpservo.rgbd import Intrinsics, RGBDFrame, SourceTimeout, mm_to_depth
 
 log = logging.getLogger(__name__)
@@ -55,6 +63,38 @@ def _import_depthai() -> Any:
     if not str(version).startswith("3."):
         raise OakDError(f"kpservo needs the DepthAI v3 API, found depthai {version}")
     return dai
+
+
+def colour_distortion(dai: Any, calib: Any) -> Distortion:
+    """The colour camera's (CAM_A) lens from a DepthAI ``CalibrationHandler``."""
+    socket = dai.CameraBoardSocket.CAM_A
+    model = calib.getDistortionModel(socket)
+    coeffs = [float(c) for c in calib.getDistortionCoefficients(socket)]
+    if model == dai.CameraModel.Perspective:
+        kept, name = 8, "brown_conrady"
+    elif model == dai.CameraModel.Fisheye:
+        kept, name = 4, "fisheye"
+    else:
+        raise OakDError(
+            f"the colour camera's calibration uses the lens model {model}, which kpservo does "
+            "not model (only Perspective and Fisheye)"
+        )
+    if len(coeffs) < kept:
+        raise OakDError(
+            f"the colour camera's calibration has {len(coeffs)} distortion coefficients, "
+            f"the {model} model needs {kept}"
+        )
+    if any(coeffs[kept:]):
+        log.warning(
+            "OAK-D colour lens: coefficients beyond the first %d (%s) are not modelled and "
+            "are ignored",
+            kept,
+            coeffs[kept:],
+        )
+    try:
+        return Distortion(name, tuple(coeffs[:kept]))
+    except ValueError as e:
+        raise OakDError(f"the colour camera's distortion coefficients are unusable: {e}") from e
 
 
 class OakDCamera:
@@ -101,7 +141,8 @@ class OakDCamera:
                 calib.getCameraIntrinsics(dai.CameraBoardSocket.CAM_A, self.width, self.height),
                 dtype=np.float64,
             )
-            self._intrinsics = Intrinsics.from_K(K, self.width, self.height)
+            lens = colour_distortion(dai, calib)
+            self._intrinsics = Intrinsics.from_K(K, self.width, self.height, lens)
             if ir_projector > 0:
                 self._device.setIrLaserDotProjectorIntensity(float(ir_projector))
             self._pipeline.start()

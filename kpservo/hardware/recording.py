@@ -3,7 +3,10 @@
 Layout (format ``kpservo-recording``, version 2)::
 
     RUN/manifest.json     format, version, num_frames, complete, rgb_format, depth_scale_m, meta
-    RUN/intrinsics.json   fx, fy, cx, cy, width, height of the colour camera
+    RUN/intrinsics.json   fx, fy, cx, cy, width, height of the colour camera; its lens as
+                          distortion_model ("brown_conrady" / "fisheye") and distortion (the
+                          OpenCV-order coefficients, [] = none; a file without the two keys,
+                          from before they were written, replays as the pinhole)
     RUN/frames.jsonl      one line per frame: index, timestamp, rgb, depth (relative paths), crc32s
     RUN/commands.jsonl    one line per command: index, timestamp, u, dt, frame (last frame index)
     RUN/rgb/NNNNNN.png    (or .jpg) colour, RGB
@@ -128,6 +131,8 @@ class Recorder:
         self._closed = False
         self._manifest_lock = threading.Lock()
         intr = {k: getattr(intrinsics, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
+        intr["distortion_model"] = intrinsics.distortion.model
+        intr["distortion"] = list(intrinsics.distortion.coeffs)
         _write_atomic(self.path / "intrinsics.json", json.dumps(with_crc(intr), indent=1).encode())
         self._frames = open(self.path / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._commands = open(self.path / "commands.jsonl", "a", encoding="utf-8")  # noqa: SIM115

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from kpservo.hardware.recording import FORMAT, READABLE_VERSIONS, canonical_json
+from kpservo.lens import Distortion
 from kpservo.rgbd import DEPTH_SCALE_M, Intrinsics, RGBDFrame, mm_to_depth
 
 
@@ -270,13 +271,27 @@ class ReplaySource:
         _check_crc(str(path), d, version)
         _check_fields(str(path), d, {"fx": _POSITIVE, "fy": _POSITIVE, "cx": _NUMBER,
                                      "cy": _NUMBER, "width": _INT, "height": _INT})  # fmt: skip
+        # The lens keys came later: a file without them is a pinhole recording.
+        coeffs = d.get("distortion", [])
+        if not (isinstance(coeffs, list) and all(_is_number(c) for c in coeffs)):
+            raise RecordingError(f"{path}: distortion is {coeffs!r}, must be a list of numbers")
         try:
-            return Intrinsics(
+            lens = Distortion(d.get("distortion_model", "brown_conrady"), tuple(coeffs))
+        except ValueError as e:
+            raise RecordingError(f"{path}: bad distortion ({e})") from e
+        try:
+            intr = Intrinsics(
                 float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                d["width"], d["height"],
+                d["width"], d["height"], lens,
             )  # fmt: skip
         except ValueError as e:
             raise RecordingError(f"{path}: bad intrinsics ({e})") from e
+        if not (-0.5 <= intr.cx <= intr.width - 0.5 and -0.5 <= intr.cy <= intr.height - 0.5):
+            raise RecordingError(
+                f"{path}: principal point (cx, cy) = ({intr.cx:g}, {intr.cy:g}) lies outside "
+                f"the {intr.width}x{intr.height} image"
+            )
+        return intr
 
     def _check_file(self, rec: dict, key: str, named_by: str) -> None:
         p = self.path / rec[key]

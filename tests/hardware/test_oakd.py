@@ -93,7 +93,11 @@ class _Queue:
         return self.items.pop(0) if self.items else None
 
 
-def fake_depthai(devices=1, K=((400.0, 0, 320.0), (0, 401.0, 199.0), (0, 0, 1))):
+def fake_depthai(
+    devices=1,
+    K=((400.0, 0, 320.0), (0, 401.0, 199.0), (0, 0, 1)),
+    lens=("Perspective", (0.0,) * 14),
+):
     log = []
     state = {}
 
@@ -123,6 +127,14 @@ def fake_depthai(devices=1, K=((400.0, 0, 320.0), (0, 401.0, 199.0), (0, 0, 1)))
             log.append(("calib", socket, w, h))
             return [list(r) for r in K]
 
+        def getDistortionModel(self, socket):
+            log.append(("lens model", socket))
+            return lens[0]
+
+        def getDistortionCoefficients(self, socket):
+            log.append(("lens coeffs", socket))
+            return list(lens[1])
+
     class Device:
         @staticmethod
         def getAllAvailableDevices():
@@ -143,6 +155,9 @@ def fake_depthai(devices=1, K=((400.0, 0, 320.0), (0, 401.0, 199.0), (0, 0, 1)))
         Device=Device,
         DeviceInfo=lambda x: x,
         CameraBoardSocket=types.SimpleNamespace(CAM_A="A", CAM_B="B", CAM_C="C"),
+        CameraModel=types.SimpleNamespace(
+            Perspective="Perspective", Fisheye="Fisheye", Equirectangular="Equirectangular"
+        ),
         ImgFrame=types.SimpleNamespace(Type=types.SimpleNamespace(BGR888i="BGR888i")),
         node=types.SimpleNamespace(
             Camera="Camera",
@@ -203,6 +218,42 @@ def test_capture_converts_frames(fake):
         cam.capture()
 
 
+def test_no_lens_in_the_calibration_is_the_pinhole(fake):
+    cam = OakDCamera(640, 400)
+    assert cam.intrinsics.is_pinhole
+    assert ("lens model", "A") in fake[1] and ("lens coeffs", "A") in fake[1]
+    cam.close()
+
+
+def test_colour_lens_comes_from_the_device_calibration(monkeypatch, caplog):
+    # A Perspective calibration gives 14 OpenCV-order values; the first 8 are the rational
+    # Brown-Conrady model, the thin-prism/tilt tail is ignored with a warning.
+    coeffs = (-0.1, 0.02, 0.001, -0.002, 0.003, 0.01, -0.02, 0.004) + (0.0, 0.0, 1e-4) + (0,) * 3
+    dai, log, _ = fake_depthai(lens=("Perspective", coeffs))
+    monkeypatch.setitem(sys.modules, "depthai", dai)
+    with caplog.at_level("WARNING", logger="kpservo.hardware.oakd"):
+        cam = OakDCamera(640, 400)
+    d = cam.intrinsics.distortion
+    assert d.model == "brown_conrady" and d.coeffs == coeffs[:8]
+    assert "not modelled" in caplog.text
+    cam.close()
+
+    dai, _, _ = fake_depthai(lens=("Fisheye", (0.1, -0.02, 0.003, -0.0004) + (0.0,) * 10))
+    monkeypatch.setitem(sys.modules, "depthai", dai)
+    cam = OakDCamera(640, 400)
+    assert cam.intrinsics.distortion.model == "fisheye"
+    assert cam.intrinsics.distortion.coeffs == (0.1, -0.02, 0.003, -0.0004)
+    cam.close()
+
+
+def test_unmodelled_lens_is_refused(monkeypatch):
+    dai, log, _ = fake_depthai(lens=("Equirectangular", (0.0,) * 14))
+    monkeypatch.setitem(sys.modules, "depthai", dai)
+    with pytest.raises(OakDError, match="lens model Equirectangular"):
+        OakDCamera(640, 400)
+    assert ("device", "close") in log
+
+
 def test_wrong_frame_size_is_reported(fake):
     dai, log, state = fake
     cam = OakDCamera(640, 400)
@@ -251,13 +302,18 @@ def test_real_depthai_has_the_v3_names():
                 "setIrLaserDotProjectorIntensity",
             ],
         ),
-        (dai.CalibrationHandler, ["getCameraIntrinsics"]),
+        (
+            dai.CalibrationHandler,
+            ["getCameraIntrinsics", "getDistortionModel", "getDistortionCoefficients"],
+        ),
         (dai.ImgFrame, ["getCvFrame", "getFrame", "getTimestamp"]),
     ]:
         missing = [n for n in names if not hasattr(obj, n)]
         assert not missing, f"{obj.__name__} lacks {missing}"
     for name in ("CAM_A", "CAM_B", "CAM_C"):
         assert hasattr(dai.CameraBoardSocket, name)
+    for name in ("Perspective", "Fisheye"):
+        assert hasattr(dai.CameraModel, name)
     assert hasattr(dai.ImgFrame.Type, "BGR888i")
     assert hasattr(dai.node.StereoDepth.PresetMode, "DEFAULT")
     assert oakd._import_depthai() is dai
