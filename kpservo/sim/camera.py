@@ -1,4 +1,5 @@
-"""The simulated camera, in one place: fovy → intrinsics, camera placement, MJCF camera element.
+"""The simulated camera, in one place: fovy → intrinsics, camera placement, MJCF camera element,
+and the lens (``LensWarp``: a pinhole rendering resampled into what a distorting lens records).
 
 Every sim world (the T-shape, the RVR+ twin) and the MJX world build their camera from here.
 
@@ -17,6 +18,7 @@ import numpy as np
 
 from kpservo.geometry import so3
 from kpservo.geometry.se3 import Pose, as_numpy
+from kpservo.lens import Distortion, undistortion_map
 from kpservo.rgbd import Intrinsics
 
 # An OpenCV camera looking straight down −z_W with x_cam = x_W (so y_cam = −y_W): the starting
@@ -24,12 +26,50 @@ from kpservo.rgbd import Intrinsics
 LOOK_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
-def intrinsics_from_fovy(width: int, height: int, fovy_deg: float) -> Intrinsics:
+def intrinsics_from_fovy(
+    width: int, height: int, fovy_deg: float, distortion: Distortion | None = None
+) -> Intrinsics:
     """MuJoCo's pinhole for a ``width × height`` image with vertical field of view ``fovy_deg``:
     fy = (H/2)/tan(fovy/2), fx = fy (square pixels), principal point ((W−1)/2, (H−1)/2) (pixel
-    centres at integers)."""
+    centres at integers); with ``distortion``, the lens that ``LensWarp`` applies on top."""
     fy = (height / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
-    return Intrinsics(fy, fy, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+    return Intrinsics(
+        fy, fy, (width - 1) / 2.0, (height - 1) / 2.0, width, height, Distortion.coerce(distortion)
+    )
+
+
+class LensWarp:
+    """What a camera with ``intr``'s lens records, from MuJoCo's pinhole rendering (same K).
+
+    Raw pixel p shows the ray of the ideal pixel ``undistort(p)``, so each output pixel samples
+    the rendering there (``cv2.remap`` with the undistortion map, ``kpservo.lens.
+    undistortion_map``): colour bilinearly, depth by nearest neighbour (never blended across
+    an edge; it stays z of the surface on that ray, registered to the raw colour grid). A raw
+    pixel whose ray falls outside the rendering (the corners under barrel distortion) or that
+    the lens has no ray for is black with no depth reading (0). Maps are built once.
+    """
+
+    def __init__(self, intr: Intrinsics) -> None:
+        map_u, map_v = undistortion_map(intr)
+        none = ~(np.isfinite(map_u) & np.isfinite(map_v))
+        # off the image by a few pixels: remap's constant border (well inside int range)
+        map_u[none], map_v[none] = -16.0, -16.0
+        self.intrinsics = intr
+        self.map_u, self.map_v = map_u, map_v
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 and (H, W) float32 metres (pinhole) -> the same through the lens."""
+        import cv2  # the batch path builds cameras without OpenCV
+
+        h, w = self.map_u.shape
+        if rgb.shape[:2] != (h, w) or depth.shape != (h, w):
+            raise ValueError(f"LensWarp for {w}x{h} got {rgb.shape} and {depth.shape}")
+        border = dict(borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out_rgb = cv2.remap(rgb, self.map_u, self.map_v, cv2.INTER_LINEAR, **border)
+        out_depth = cv2.remap(
+            np.asarray(depth, np.float32), self.map_u, self.map_v, cv2.INTER_NEAREST, **border
+        )
+        return out_rgb, out_depth
 
 
 def camera_pose_in_plane(tilt, azimuth, yaw, distance) -> Pose:

@@ -25,7 +25,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kpservo.rgbd import RGBDFrame  # noqa: E402
-from kpservo.sim.camera import fmt_floats  # noqa: E402
+from kpservo.sim.camera import LensWarp, fmt_floats  # noqa: E402
 from kpservo.vision.io import read_rgb  # noqa: E402
 
 # --------------------------------------------------------------------------------------------
@@ -510,6 +510,7 @@ class RenderedWorld:
     """
 
     _renderer: RGBDRenderer | None = None
+    _lens: LensWarp | None = None  # built on the first frame of a world with a lens
 
     def _load_model(self, model: mujoco.MjModel, body: str) -> None:
         """Take the compiled world: its data, the camera "cam", the body ``body``, the noise."""
@@ -526,6 +527,10 @@ class RenderedWorld:
         if self._renderer is None:
             self._renderer = RGBDRenderer(self.model, self.config.width, self.config.height)
         rgb, depth = self._renderer.render(self.data, self.camera_id)
+        if not self._intrinsics.is_pinhole:  # the lens acts before the depth sensor's noise
+            if self._lens is None:
+                self._lens = LensWarp(self._intrinsics)
+            rgb, depth = self._lens(rgb, depth)
         if noisy:
             if self._depth_static is None:
                 seed = int(getattr(self.config, "seed", 0))

@@ -40,6 +40,7 @@ import numpy as np  # noqa: E402
 from kpservo.geometry import so3  # noqa: E402
 from kpservo.geometry.pinhole import project_points  # noqa: E402
 from kpservo.geometry.se3 import Pose, as_numpy, compose_np, inverse_np  # noqa: E402
+from kpservo.lens import Distortion  # noqa: E402
 from kpservo.rgbd import Intrinsics, RGBDFrame  # noqa: E402
 from kpservo.sim import render as _render  # noqa: E402
 from kpservo.sim import tshape_mjcf  # noqa: E402
@@ -61,6 +62,8 @@ class TShapeConfig:
     camera_distance_m: float = 1.0  # camera centre to plane centre, along the optical axis
     near_m: float = 0.05  # OpenGL near clipping plane, metres
     far_m: float = 6.0  # OpenGL far clipping plane, metres
+    lens_model: str = "brown_conrady"  # "brown_conrady" or "fisheye" (kpservo.lens)
+    lens_coeffs: tuple[float, ...] = ()  # OpenCV order; () = pinhole (sim.camera.LensWarp)
     # --- plane of motion relative to the camera -----------------------------------------------
     tilt_deg: float | None = None  # angle between optical axis and plane normal (None: drawn)
     max_tilt_deg: float = 30.0  # upper bound of a drawn tilt
@@ -115,6 +118,10 @@ class TShapeConfig:
             bad("camera_distance_m", self.camera_distance_m, "must exceed near_m")
         if not 0 < self.near_m < self.far_m:
             bad("near_m/far_m", (self.near_m, self.far_m), "need 0 < near < far")
+        try:
+            Distortion(self.lens_model, tuple(self.lens_coeffs))
+        except ValueError as e:
+            bad("lens_model/lens_coeffs", (self.lens_model, self.lens_coeffs), str(e))
         if not 0 <= self.max_tilt_deg < 80:
             bad("max_tilt_deg", self.max_tilt_deg, "must lie in [0, 80)")
         if self.tilt_deg is not None and not 0 <= self.tilt_deg < 80:
@@ -180,8 +187,10 @@ class TShapeConfig:
         return math.radians(tilt), math.radians(az), math.radians(yaw)
 
     def intrinsics(self) -> Intrinsics:
-        """The pinhole of MuJoCo's camera (``sim.camera.intrinsics_from_fovy``)."""
-        return intrinsics_from_fovy(self.width, self.height, self.fovy_deg)
+        """The pinhole of MuJoCo's camera (``sim.camera.intrinsics_from_fovy``) and the lens
+        the rendered frames pass through (none by default)."""
+        lens = Distortion(self.lens_model, tuple(self.lens_coeffs))
+        return intrinsics_from_fovy(self.width, self.height, self.fovy_deg, lens)
 
 
 # --------------------------------------------------------------------------------------------
@@ -249,8 +258,9 @@ def body_pose_plane(q: np.ndarray, config: TShapeConfig) -> Pose:
 
 
 def project_np(points_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """(N, 3) camera-frame points -> (N, 2) pixels (u, v), float64."""
-    return project_points(np.asarray(points_cam, float), intr.fx, intr.fy, intr.cx, intr.cy)
+    """(N, 3) camera-frame points -> (N, 2) raw pixels (u, v) through ``intr``'s lens, float64."""
+    uv = project_points(np.asarray(points_cam, float), intr.fx, intr.fy, intr.cx, intr.cy)
+    return uv if intr.is_pinhole else intr.distort_points(uv)
 
 
 def body_hull_points_plane(config: TShapeConfig) -> np.ndarray:
@@ -292,14 +302,19 @@ def view_violation(
     if np.any(pc[:, 2] <= config.near_m):
         return f"the body comes closer than near_m={config.near_m} m to the camera"
     uv = project_np(pc, intr)
+    # With a lens the body must be inside the raw image and inside the pinhole rendering that
+    # the raw image is resampled from (LensWarp): both projections are checked.
+    uv = uv if intr.is_pinhole else np.concatenate([uv, project_np(pc, intr.pinhole())])
     out = (
-        (uv[:, 0] < m)
+        ~np.all(np.isfinite(uv), axis=1)
+        | (uv[:, 0] < m)
         | (uv[:, 0] > intr.width - 1 - m)
         | (uv[:, 1] < m)
         | (uv[:, 1] > intr.height - 1 - m)
     )
     if np.any(out):
-        worst = uv[np.argmax(np.abs(uv - [intr.cx, intr.cy]).max(axis=1))]
+        bad = np.where(np.isfinite(uv), uv, np.inf)[out]  # the farthest of the points out
+        worst = bad[np.argmax(np.abs(bad - [intr.cx, intr.cy]).max(axis=1))]
         return (
             f"takes the body out of view: over the joint range (slides ±{r} m, hinge "
             f"±{config.hinge_range_deg} deg) a body point projects to pixel "
