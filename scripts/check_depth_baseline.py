@@ -8,8 +8,8 @@ depth camera's motion; ``experiments/relative_pose.py`` by default registers dep
 a similarity and reports the colour camera's motion. Per folder this script fits the registration
 twice (the similarity, and with the colour camera's centre b free: ``baseline=True`` of
 ``vision.camera.estimate_depth_registration``) and runs the default estimator of
-``relative_pose`` four ways, each scored against the reference poses beside the fixed SIFT
-baseline of the same run:
+``kpservo.pipeline.relpose`` four ways, each scored against the reference poses beside the fixed
+SIFT baseline of the same run:
 
 - ``similarity``: the default (the colour camera's motion);
 - ``similarity, depth frame (+b)`` / ``(-b)``: the same poses taken over to the depth camera with
@@ -29,10 +29,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from check_reference_poses import ROOT, existing_folders, write_report
+
+from kpservo.pipeline import relpose as rp
+from kpservo.pipeline.relpose.windows import REPO, existing_folders, write_report
 
 
-def _medians(rp, results, refs, base_err) -> dict:
+def _medians(results, refs, base_err) -> dict:
     err = rp.evaluate(results, refs)[1:]
     rot, trans = float(np.median(err[:, 0])), float(np.median(err[:, 1]))
     return {
@@ -43,7 +45,7 @@ def _medians(rp, results, refs, base_err) -> dict:
     }
 
 
-def check_folder(rp, folder_path: Path) -> dict:
+def check_folder(folder_path: Path) -> dict:
     from kpservo.vision.io import read_rgbd_folder
 
     cfg = rp.RelativePoseConf(data_dir=str(folder_path))
@@ -76,7 +78,7 @@ def check_folder(rp, folder_path: Path) -> dict:
             "rotation_median_deg": float(np.median(base_err[:, 0])),
             "translation_median_m": float(np.median(base_err[:, 1])),
         },
-        "variants": {k: _medians(rp, v, refs, base_err) for k, v in variants.items()},
+        "variants": {k: _medians(v, refs, base_err) for k, v in variants.items()},
     }
 
 
@@ -85,17 +87,14 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("folders", nargs="*", type=Path, default=None)
-    ap.add_argument("--out", type=Path, default=ROOT / "results" / "depth_baseline.json")
+    ap.add_argument("--out", type=Path, default=REPO / "results" / "depth_baseline.json")
     args = ap.parse_args()
     folders = existing_folders(args.folders)
     if folders is None:
         return 2
-    sys.path.insert(0, str(ROOT / "experiments"))
-    import relative_pose as rp
-
     rows = []
     for f in folders:
-        r = check_folder(rp, f)
+        r = check_folder(f)
         rows.append(r)
         fit = r["baseline_fit"]["fitted"]
         print(

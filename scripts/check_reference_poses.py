@@ -24,18 +24,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
-import platform
 import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_FOLDERS = [
-    ROOT.parent / "shared" / "data" / f"redkitchen-{a}-{a + 49}" for a in (300, 600, 900)
-]
+from kpservo.pipeline.relpose.windows import REPO, existing_folders, write_report
 
 
 def _rotation_angle(R: np.ndarray) -> float:
@@ -152,30 +146,6 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def existing_folders(folders: list[Path] | None) -> list[Path] | None:
-    """The folders asked for (default: the three redkitchen windows), or None, with a message
-    on stderr, if any of them is missing."""
-    folders = folders or DEFAULT_FOLDERS
-    missing = [str(f) for f in folders if not f.is_dir()]
-    if missing:
-        print(f"folder(s) not found: {', '.join(missing)}", file=sys.stderr)
-        return None
-    return folders
-
-
-def write_report(path: Path, what: str, rows: list[dict]) -> None:
-    """One JSON: what it measures, the command, date and machine, and a row per folder."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    out = {
-        "what": what,
-        "command": "python " + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "date": datetime.date.today().isoformat(),
-        "machine": {"processor": platform.processor(), "machine": platform.machine()},
-        "folders": rows,
-    }
-    path.write_text(json.dumps(out, indent=2))
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -186,7 +156,7 @@ def main() -> int:
     ap.add_argument("--focal-step", type=float, default=15.0)
     ap.add_argument("--step", type=int, default=2, help="check every step-th frame against frame 0")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=ROOT / "results" / "reference_poses.json")
+    ap.add_argument("--out", type=Path, default=REPO / "results" / "reference_poses.json")
     args = ap.parse_args()
     folders = existing_folders(args.folders)
     if folders is None:

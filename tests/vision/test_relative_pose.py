@@ -1,18 +1,18 @@
-"""experiments/relative_pose.py: config schema, the ray-aware refinement, and the acceptance
-on real RGB-D frames (our default vs the plain SIFT baseline run in the same script)."""
+"""kpservo.pipeline.relpose (experiments/relative_pose.py): config schema, the ray-aware
+refinement, and the acceptance on real RGB-D frames (our default vs the plain SIFT baseline
+run in the same script)."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from kpservo.pipeline import relpose as rp
+
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "experiments"))
-rp = pytest.importorskip("relative_pose")
 
 
 def test_config_typos_and_wrong_types_fail():
@@ -20,6 +20,7 @@ def test_config_typos_and_wrong_types_fail():
     from hydra.errors import ConfigCompositionException
     from omegaconf import OmegaConf
 
+    rp.register()
     with initialize_config_dir(str(REPO / "conf"), version_base="1.3"):
         cfg = compose("relative_pose", overrides=["data_dir=/x"])
         conf = OmegaConf.to_object(cfg)
