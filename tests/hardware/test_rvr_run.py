@@ -184,9 +184,11 @@ def test_lowered_cap_lowers_the_servo_limit_with_a_note(tmp_path):
     spec = importlib.util.spec_from_file_location("rvr_run", SCRIPT)
     rvr_run = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rvr_run)
+    from kpservo.pipeline.rvr.run import servo_config
+
     a = rvr_run.parse_args(["servo", "--max-linear", "0.2"])
     with pytest.warns(RuntimeWarning, match="lowered from its default 0.4 to the safety cap 0.2"):
-        cfg, notes = rvr_run.servo_config(a)
+        cfg, notes = servo_config(a)
     assert cfg.max_linear_m_s == 0.2 and cfg.max_angular_rad_s == 1.5 and len(notes) == 1
 
 

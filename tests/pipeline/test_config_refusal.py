@@ -9,9 +9,9 @@ work is done. Checked in-process where each entry point validates:
 * ``experiments/ablate.py``: its schema (AblateConf), then what ``ablation.run_job`` builds
   before it compiles (``expand_cells``, ``engine_config``, ``cell_profile``);
 * ``scripts/rvr_run.py``: ``parse_args`` + ``check_args``, and ``Devices`` / ``safe_actuator``
-  reading conf/hardware/*.yaml, with every device stubbed to raise ``DeviceTouched``, so a
-  refusal is seen to come before a camera, robot or renderer is opened; and the frozen configs
-  it builds from its arguments;
+  (``kpservo.pipeline.rvr.run``) reading conf/hardware/*.yaml, with every device stubbed to
+  raise ``DeviceTouched``, so a refusal is seen to come before a camera, robot or renderer is
+  opened; and the frozen configs it builds from its arguments;
 * the OAK-D driver's own argument check.
 
 Each table also has accepted controls (the shipped defaults) so that a refusal cannot come from
@@ -35,6 +35,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from kpservo.pipeline.rvr import run as rvr_pkg
+from kpservo.pipeline.rvr.run import settings as run_settings
 
 REPO = Path(__file__).resolve().parents[2]
 CONF = REPO / "conf"
@@ -311,13 +314,13 @@ def tiny_recording(tmp_path_factory) -> Path:
 
 def with_yaml(monkeypatch, rvr_run, name: str, **values) -> None:
     """conf/hardware/<name>.yaml as shipped, with ``values`` replacing or adding keys."""
-    real = rvr_run._load_yaml
+    real = run_settings._load_yaml
 
     def patched(which: str) -> dict:
         d = real(which)
         return {**d, **values} if which == name else d
 
-    monkeypatch.setattr(rvr_run, "_load_yaml", patched)
+    monkeypatch.setattr(run_settings, "_load_yaml", patched)
 
 
 def rvr_args(rvr_run, *argv: str):
@@ -386,10 +389,10 @@ def test_rvr_run_shipped_hardware_yaml_reaches_the_devices(rvr_run, no_devices, 
     for argv in (SIM, OAKD, RVR):
         argv = [x.format(rec=tiny_recording) for x in argv]
         with pytest.raises(DeviceTouched):
-            rvr_run.Devices(rvr_run.parse_args(argv)).__enter__()
+            rvr_pkg.Devices(rvr_run.parse_args(argv)).__enter__()
     assert no_devices[0].dt_s == pytest.approx(0.1)  # the twin: 10 fps default
     dev = types.SimpleNamespace(robot=object(), twin=None, workspace=lambda: None)
-    act = rvr_run.safe_actuator(rvr_run.parse_args(["record-translation"]), dev, None)
+    act = rvr_pkg.safe_actuator(rvr_run.parse_args(["record-translation"]), dev, None)
     assert act.max_linear_m_s == pytest.approx(0.4) and act.max_duration_s == pytest.approx(60)
 
 
@@ -439,7 +442,7 @@ def test_rvr_run_refuses_bad_hardware_settings_before_opening_a_device(
     with_yaml(monkeypatch, rvr_run, yaml, **values)
     a = rvr_run.parse_args([x.format(rec=tiny_recording) for x in argv])
     with pytest.raises(ValueError, match=message):  # not DeviceTouched: nothing was opened
-        rvr_run.Devices(a).__enter__()
+        rvr_pkg.Devices(a).__enter__()
 
 
 @pytest.mark.parametrize(
@@ -464,7 +467,7 @@ def test_rvr_run_refuses_impossible_safety_limits(rvr_run, monkeypatch, argv, va
     with_yaml(monkeypatch, rvr_run, "limits", **values)
     dev = types.SimpleNamespace(robot=object(), twin=None, workspace=lambda: None)
     with pytest.raises(ValueError, match=message):
-        rvr_run.safe_actuator(rvr_run.parse_args(["record-translation", *argv]), dev, None)
+        rvr_pkg.safe_actuator(rvr_run.parse_args(["record-translation", *argv]), dev, None)
 
 
 # ---- the frozen configs the entry points build ------------------------------------------------

@@ -14,7 +14,9 @@ concern a module:
 - ``sequences``: sequences as recording folders, and the twin's set for ``source=sim``.
 - ``analysis``: per method (XFeat+RotRef, LK, SIFT) the Table I/II figures of one sequence.
 
-The run script's safety layer (``SafeActuator``, ``EStop``) lives in ``kpservo.hardware.safety``.
+The run script's machinery (settings, devices, modes; ``scripts/rvr_run.py`` keeps its command
+line) is the subpackage ``run``, imported on its own; its safety layer (``SafeActuator``,
+``EStop``) lives in ``kpservo.hardware.safety``.
 """
 
 from kpservo.pipeline.rvr.analysis import (
