@@ -4,6 +4,7 @@ same seeds: identification and servo outcomes equal, floats within float32 round
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -14,8 +15,22 @@ import pytest
 from kpservo.batch import EngineConfig, make_engine, make_params
 from kpservo.batch import kernels as kernels_module
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "geometry"))
-import _ransac_reference  # noqa: E402
+
+def _reference_module(name: str):
+    """tests/geometry/<name>.py as the module ``name`` (registered, so the references' own
+    imports of each other by name find it), without adding tests/geometry to the import path."""
+    if name in sys.modules:
+        return sys.modules[name]
+    path = Path(__file__).resolve().parents[1] / "geometry" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+_reference_module("_kabsch_reference")  # imported by name by _ransac_reference
+_ransac_reference = _reference_module("_ransac_reference")
 
 B = 8
 # The RANSAC-KU estimator: the part the fast engine rewrote (and the one the reference RANSAC

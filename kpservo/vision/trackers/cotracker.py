@@ -14,6 +14,8 @@ and raises :class:`CoTrackerUnavailable` naming what is missing and where it loo
 from __future__ import annotations
 
 import glob
+import importlib
+import importlib.util
 import os
 import sys
 from collections.abc import Iterable
@@ -59,6 +61,24 @@ def find_checkpoint(checkpoint: str | Path | None = None) -> Path:
     )
 
 
+def _import_from_clone(package: Path):
+    """``cotracker.predictor`` from the package folder of a clone, import path untouched:
+    the package is registered under its own name, so its absolute ``cotracker.*`` imports
+    resolve inside the clone."""
+    spec = importlib.util.spec_from_file_location(
+        "cotracker", package / "__init__.py", submodule_search_locations=[str(package)]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["cotracker"] = module
+    try:
+        spec.loader.exec_module(module)
+        return importlib.import_module("cotracker.predictor")
+    except BaseException:
+        for name in [n for n in sys.modules if n == "cotracker" or n.startswith("cotracker.")]:
+            del sys.modules[name]
+        raise
+
+
 def import_cotracker():
     """Import ``cotracker.predictor`` from an installed package or the torch-hub clone."""
     try:
@@ -69,14 +89,9 @@ def import_cotracker():
         pass
     clones = sorted(glob.glob(str(_hub_dir() / "facebookresearch_co-tracker_*")))
     for clone in clones:
-        if (Path(clone) / "cotracker" / "predictor.py").is_file():
-            sys.path.insert(0, clone)
-            try:
-                from cotracker import predictor  # type: ignore[import-not-found]
-
-                return predictor
-            finally:
-                sys.path.remove(clone)
+        package = Path(clone) / "cotracker"
+        if (package / "predictor.py").is_file() and (package / "__init__.py").is_file():
+            return _import_from_clone(package)
     raise CoTrackerUnavailable(
         "CoTracker's model code is missing: no importable 'cotracker' package and no torch-hub "
         f"clone under {_hub_dir()}. Install a local clone of facebookresearch/co-tracker "
