@@ -1,5 +1,5 @@
 # Relative pose of every frame of an RGB-D folder w.r.t. its first frame (experiments/relative_pose.py).
-# Schema, types and per-field comments: RelativePoseConf in experiments/relative_pose.py
+# Schema, types and per-field comments: RelativePoseConf in kpservo/pipeline/relpose/config.py
 # (a typo or a wrong type fails at start-up). Defaults chosen by measurement on all three
 # windows in ../shared/data (redkitchen 300-349, 600-649, 900-949), judged on the worst of the
 # six per-window ratios to the baseline; the evidence is in docs/architecture.md
