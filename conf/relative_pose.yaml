@@ -65,4 +65,12 @@ refine:                # estimator=ku: ray-aware Gauss-Newton on the RANSAC inli
   huber: 2.0
 
 baseline: true
+
+open3d:                # Open3D's hybrid RGB-D odometry on the same pairs (bench extra; skipped, with the reason, without it)
+  enabled: true
+  registered: false    # false: colour and depth as the folder gives them (as the plain baseline)
+  init_from_previous: true
+  depth_diff_max: 0.03
+  iterations: [20, 10, 5]
+
 plot: true

@@ -10,6 +10,9 @@ Estimators run side by side on the same frame pairs (``kpservo.pipeline.relpose`
 
 - ``baseline``: SIFT + Lowe ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch, colour
   and depth taken as registered (what a plain pipeline does; fixed, not configurable);
+- ``open3d``: Open3D's hybrid RGB-D odometry (``compute_rgbd_odometry`` with
+  ``RGBDOdometryJacobianFromHybridTerm``), where the ``bench`` extra is installed; otherwise
+  metrics.json says ``"open3d": {"available": false, "reason": ...}`` and the run goes on;
 - ours (config below, defaults picked by measurement on all three redkitchen windows, see
   docs/architecture.md): depth registered to colour by a similarity fitted to the sequence's
   own edges where that fit clearly beats the identity (no ground truth), matcher + depth
@@ -23,9 +26,9 @@ Estimators run side by side on the same frame pairs (``kpservo.pipeline.relpose`
 
 Writes into the Hydra run dir: ``metrics.json`` (``rotation_error_deg`` and
 ``translation_error_m``, each ``{median, p90}`` over frames 1..T-1, for ours; the same for
-``baseline``; ours' ratios ``ratio_to_baseline``; the registration's fit and gate; for each,
-``lever_arm``: the translation error explained as a rotation about a point b),
-``per_frame.csv`` and ``errors.png``; prints the table.
+``baseline`` and ``open3d``; ours' ratios ``ratio_to_baseline`` and ``ratio_to_open3d``; the
+registration's fit and gate; for each, ``lever_arm``: the translation error explained as a
+rotation about a point b), ``per_frame.csv`` and ``errors.png``; prints the table.
 """
 
 from __future__ import annotations

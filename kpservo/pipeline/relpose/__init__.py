@@ -7,6 +7,7 @@ module:
   reprojection fit, the ray-aware refinement).
 - ``estimator``: ``Estimator`` (match, sample depth, fit; direct, chained or both per frame),
   ours (``make_estimator``, with the depth registration) and the plain SIFT baseline.
+- ``open3d_odometry``: Open3D's hybrid RGB-D odometry on the same pairs (optional dependency).
 - ``metrics``: pose errors, summaries, ratios and the lever-arm diagnostic.
 - ``report``: per_frame.csv, errors.png, metrics.json, the printed table.
 - ``experiment``: one window end to end (``load_window``, ``run_experiment``).
@@ -15,6 +16,7 @@ module:
 from kpservo.pipeline.relpose.config import (
     DepthConf,
     MatcherConf,
+    Open3DConf,
     RansacConf,
     RefineConf,
     RegistrationConf,
@@ -43,12 +45,15 @@ from kpservo.pipeline.relpose.metrics import (
     pose_errors,
     summary,
 )
+from kpservo.pipeline.relpose.open3d_odometry import Open3DOdometry, import_open3d
 from kpservo.pipeline.relpose.report import format_table
 
 __all__ = [
     "DepthConf",
     "Estimator",
     "MatcherConf",
+    "Open3DConf",
+    "Open3DOdometry",
     "RansacConf",
     "RefineConf",
     "RegistrationConf",
@@ -61,6 +66,7 @@ __all__ = [
     "fit_pose_reprojection",
     "fit_registration",
     "format_table",
+    "import_open3d",
     "lever_arm",
     "load_window",
     "make_estimator",

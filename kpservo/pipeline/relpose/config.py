@@ -79,6 +79,23 @@ class ReprojectionConf:
 
 
 @dataclasses.dataclass
+class Open3DConf:
+    # Open3D's hybrid (photometric + depth) RGB-D odometry between the same pairs (frame 0,
+    # frame k) as the other estimators: a second, dense anchor beside the plain baseline. Runs
+    # only where the optional `bench` extra (open3d) is installed; metrics.json says when not.
+    enabled: bool = True  # run it when open3d can be imported
+    # false: colour and depth as the folder gives them (as the plain baseline takes them);
+    # true: the depth registered to colour as ours is (the registration's colour intrinsics)
+    registered: bool = False
+    init_from_previous: bool = True  # start frame k from frame k-1's result (else identity)
+    # largest depth difference of a correspondence, metres (Open3D's default); the depth
+    # range is depth.min_depth .. depth.max_depth
+    depth_diff_max: float = 0.03
+    # Gauss-Newton steps per pyramid level, in Open3D's order (its default)
+    iterations: list[int] = dataclasses.field(default_factory=lambda: [20, 10, 5])
+
+
+@dataclasses.dataclass
 class RelativePoseConf:
     data_dir: str = MISSING  # folder in the 7-Scenes / tsdf-fusion layout
     depth_scale: float = 1e-3  # metres per raw depth unit (7-Scenes: millimetres)
@@ -95,6 +112,7 @@ class RelativePoseConf:
     refine: RefineConf = dataclasses.field(default_factory=RefineConf)
     reprojection: ReprojectionConf = dataclasses.field(default_factory=ReprojectionConf)
     baseline: bool = True  # also run the plain SIFT baseline on the same frames
+    open3d: Open3DConf = dataclasses.field(default_factory=Open3DConf)
     plot: bool = True  # write errors.png
 
 

@@ -14,14 +14,15 @@ import numpy as np
 ESTIMATORS = (
     ("ours", None, "o-"),
     ("baseline (SIFT, nearest depth)", "baseline", "s--"),
+    ("Open3D hybrid RGB-D odometry", "open3d", "^:"),
 )
 
 
 def write_per_frame_csv(path: Path, ids, ours: list[dict], errors: dict[str, np.ndarray]) -> None:
     """One row a frame: ours' errors and fit counts, then each other estimator's errors.
 
-    errors: name -> (T, 2) rotation deg, translation m; "ours" first, then e.g. "baseline"
-    (their columns are prefixed with the name)."""
+    errors: name -> (T, 2) rotation deg, translation m; "ours" first, then e.g. "baseline",
+    "open3d" (their columns are prefixed with the name)."""
     err = errors["ours"]
     others = [(name, e) for name, e in errors.items() if name != "ours"]
     with open(path, "w", newline="") as fh:
@@ -101,4 +102,7 @@ def format_table(metrics: dict) -> str:
             f"{label:32s} {rot['median']:8.3f} ({rot['p90']:7.3f}) "
             f"{100 * trans['median']:8.2f} ({100 * trans['p90']:7.2f}){tail}"
         )
+    o3d = metrics.get("open3d")
+    if isinstance(o3d, dict) and "rotation_error_deg" not in o3d:
+        lines.append(f"{'Open3D hybrid RGB-D odometry':32s} not run: {o3d['reason']}")
     return "\n".join(lines)
