@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/relative_pose/redkitchen-600-649
+    dir: /tmp/rp/redkitchen-600-649
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/relative_pose/redkitchen-600-649
+    - hydra.run.dir=/tmp/rp/redkitchen-600-649
     - hydra.mode=RUN
     task:
     - data_dir=../shared/data/redkitchen-600-649
@@ -131,18 +131,18 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /work/wt-relpose
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/conf
+    - path: /work/wt-relpose/conf
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/relative_pose/redkitchen-600-649
+    output_dir: /tmp/rp/redkitchen-600-649
     choices:
       hydra/env: default
       hydra/callbacks: null

@@ -49,4 +49,13 @@ reprojection:
   iterations: 8
   use_prev: true
 baseline: true
+open3d:
+  enabled: true
+  registered: false
+  init_from_previous: true
+  depth_diff_max: 0.03
+  iterations:
+  - 20
+  - 10
+  - 5
 plot: true

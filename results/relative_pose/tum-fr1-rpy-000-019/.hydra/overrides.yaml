@@ -1,0 +1,1 @@
+- data_dir=../shared/data/tum-fr1-rpy-000-019
