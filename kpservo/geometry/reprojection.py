@@ -434,16 +434,20 @@ def estimate_pose_reprojection(
     r, front = residual_px(r2.pose)
     inl = valid & front & (r < inlier_px)
     num = jnp.sum(inl).astype(jnp.int32)
-    # A pose needs inliers that span at least a line's worth more than a point: the second
-    # principal spread of the inlier reference points must be a noticeable share of the first
-    # (coincident or collinear sets leave the rotation about their line free).
+    # A pose needs inliers that span at least a line's worth more than a point: the spread of
+    # the inlier reference points across their principal line must be a noticeable share of
+    # the spread along it (coincident or collinear sets leave the rotation about it free).
     wi = inl.astype(dtype)
     mu = jnp.sum(wi[:, None] * Pc, 0) / jnp.maximum(jnp.sum(wi), 1.0)
     D = (Pc - mu) * wi[:, None]
     inv_w = 1.0 / jnp.maximum(jnp.sum(wi), 1.0)
     cov = [[jnp.sum(D[:, a] * D[:, b]) * inv_w for b in range(3)] for a in range(3)]
-    lam = sym3_eigvalsh(jnp.stack([jnp.stack(row) for row in cov]))  # ascending
-    spread = (lam[1] > 1e-4 * lam[2]) & (lam[2] > 1e-12)
+    lam_max = sym3_eigvalsh(jnp.stack([jnp.stack(row) for row in cov]))[2]
+    # The two smaller principal spreads together (trace − λ_max): exact to ~ε·λ_max, where
+    # the closed form's middle eigenvalue alone is ~√ε·λ_max off when the two smaller ones
+    # coincide, as they do for collinear points.
+    spread_2 = cov[0][0] + cov[1][1] + cov[2][2] - lam_max
+    spread = (spread_2 > 1e-4 * lam_max) & (lam_max > 1e-12)
     ok = r1.ok & r2.ok & (num >= jnp.maximum(min_inliers, 4)) & spread
     if require_depth:
         ok = ok & ku.ok

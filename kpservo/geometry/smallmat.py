@@ -80,8 +80,10 @@ def spd_solve(M: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
 def sym3_eigvalsh(C: jnp.ndarray) -> jnp.ndarray:
     """Eigenvalues (3,) ascending of a symmetric 3×3 C, in closed form (the trigonometric
     solution of the characteristic cubic: O. K. Smith, "Eigenvalues of a symmetric 3 × 3
-    matrix", CACM 4(4), 1961). The middle one is 3q − λ_max − λ_min, so its absolute error is
-    about float32 ε·‖C‖: ratios λ_mid/λ_max resolve down to ~1e-6.
+    matrix", CACM 4(4), 1961). A simple eigenvalue comes out to about float32 ε·‖C‖; a repeated
+    pair to only about √ε·‖C‖ (the arccos is ill-conditioned there): so for "how much spread
+    is left beside the largest" use trace − λ_max, which is exact to ~ε·‖C‖ when λ_max is
+    simple, rather than the middle value.
     """
     assert C.shape == (3, 3), C.shape
     a, b, c = C[0, 0], C[1, 1], C[2, 2]
