@@ -201,11 +201,14 @@ def refine_pose_reprojection(
             return None if a_ is None or b_ is None else a_ * b_
 
         ij = [(i, j) for i in range(6) for j in range(i, 6)]
-        # One sum per entry (not a stack then a sum: XLA would write the (27, N) stack out);
-        # sibling reductions over the same points become one multi-output fusion.
-        at = {(i, j): jnp.sum(acc([prod(J[i], J[j]) for J, _ in rows])) for i, j in ij}
-        g = jnp.stack([jnp.sum(acc([prod(J[i], r) for J, r in rows])) for i in range(6)])
+        sums = [acc([prod(J[i], J[j]) for J, _ in rows]) for i, j in ij]
+        sums += [acc([prod(J[i], r) for J, r in rows]) for i in range(6)]
+        # One (27, N) stack summed over the points. Measured on an H100 (B = 1, loops kept):
+        # 421 kernels a step this way, 457 with 27 separate sums (XLA split those).
+        tot = jnp.sum(jnp.stack(sums), axis=1)
+        at = {ij_: tot[k] for k, ij_ in enumerate(ij)}
         A = jnp.stack([jnp.stack([at[min(i, j), max(i, j)] for j in range(6)]) for i in range(6)])
+        g = tot[len(ij) :]
         return cost, A, g
 
     def perturbed(R, t, d):
