@@ -13,6 +13,7 @@ depth_scale: 0.001     # metres per raw depth unit
 first: null
 last: null
 stride: 1
+lens: true             # undistort keypoints with camera-distortion.txt (ours and the baseline)
 mode: auto             # direct | chain | auto (direct, chain when frame 0 gives < chain_min_inliers)
 chain_min_inliers: 30
 estimator: reprojection  # reprojection (2D-3D fit, geometry.reprojection) | ku (RANSAC-KU + refine)

@@ -102,6 +102,9 @@ class RelativePoseConf:
     first: int | None = None  # first frame number to use (inclusive; null = from the start)
     last: int | None = None  # last frame number (inclusive; null = to the end)
     stride: int = 1  # use every stride-th frame
+    # the folder's lens (camera-distortion.txt), for ours and the baseline alike: keypoints
+    # undistorted before back-projection and the pixel fit; false = raw keypoints as pinhole
+    lens: bool = True
     mode: str = "auto"  # direct (to frame 0) | chain (to the previous frame) | auto
     chain_min_inliers: int = 30  # auto: fewer direct inliers than this -> chain instead
     estimator: str = "reprojection"  # reprojection (2D-3D fit) | ku (RANSAC-KU + refine below)

@@ -61,6 +61,17 @@ class Estimator:
     refine: RefineConf | None = None
     reprojection: ReprojectionConf | None = None  # set: the 2D-3D fit instead of KU + refine
 
+    def fit_pixels(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Raw keypoints (N, 2) -> (the ideal pinhole pixels of their rays, the pixel fit's
+        input (N, 2) float64, 0 where the lens has no ray; (N,) bool, has a ray). Without a
+        lens the keypoints themselves."""
+        uv = np.asarray(uv, np.float64)
+        if self.intrinsics.is_pinhole:
+            return uv, np.ones(len(uv), bool)
+        ideal = self.intrinsics.undistort_points(uv)
+        ok = np.all(np.isfinite(ideal), axis=1)
+        return np.where(ok[:, None], ideal, 0.0), ok
+
     def prepare(self, frame: RGBDFrame):
         """-> (features of the colour image, depth registered to it)."""
         depth = self.registration.warp_depth(frame.depth, self.depth_intrinsics)
@@ -68,7 +79,12 @@ class Estimator:
 
     def pair(self, key, a, b, prev=None):
         """(features, depth) of frames a and b -> (T_b_a (4, 4), num_inliers, num_matches, ok);
-        prev: (4, 4) a guess of T_b_a (the reprojection fit's second start) or None."""
+        prev: (4, 4) a guess of T_b_a (the reprojection fit's second start) or None.
+
+        Depth is read at the raw keypoints (the depth map lies on the raw colour grid);
+        back-projection scales the undistorted ray (``back_project``) and the pixel fit gets
+        undistorted keypoints (``fit_pixels``), so with a lens every fit is the pinhole one on
+        ideal pixels."""
         fa, da = a
         fb, db = b
         m = self.matcher.match_features(fa, fb)
@@ -79,8 +95,9 @@ class Estimator:
         Pa, _ = back_project(m.kpts0, za, self.intrinsics)
         if self.reprojection is not None:
             pc = self.reprojection
+            uv, ray = self.fit_pixels(m.kpts1)
             T, inl, ok = fit_pose_reprojection(
-                key, Pa, m.kpts1, np.where(vb, zb, 0.0), va, self.intrinsics,
+                key, Pa, uv, np.where(vb & ray, zb, 0.0), va & ray, self.intrinsics,
                 prev if pc.use_prev else None, self.ransac, pc,
             )  # fmt: skip
             return T, int(inl.sum()), len(m), ok
@@ -125,11 +142,19 @@ class Estimator:
         return [dict(r, T=colour_to_depth_motion(r["T"], b)) for r in out]
 
 
-def baseline_estimator(folder: RGBDFolder) -> Estimator:
+def folder_intrinsics(folder: RGBDFolder, lens: bool = True) -> Intrinsics:
+    """The folder's intrinsics with its lens (``camera-distortion.txt``) or, lens=False, the
+    pinhole of the same K (a control: raw keypoints taken as ideal ones)."""
+    return folder.intrinsics if lens else folder.intrinsics.pinhole()
+
+
+def baseline_estimator(folder: RGBDFolder, lens: bool = True) -> Estimator:
     """The plain pipeline the acceptance compares against (fixed, not configurable): SIFT +
     Lowe ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch, colour and depth taken as
-    registered, the folder's intrinsics."""
-    intrinsics = folder.intrinsics
+    registered, the folder's intrinsics and the same lens model as ours (``lens``: the app's
+    ``lens`` setting; keypoints undistorted before back-projection, depth read at the raw
+    pixel)."""
+    intrinsics = folder_intrinsics(folder, lens)
     return Estimator(
         matcher=make_matcher("sift", ratio=0.85),
         depth_kwargs={"method": "nearest"},
@@ -183,9 +208,9 @@ def make_estimator(
     cfg: RelativePoseConf, folder: RGBDFolder, frames: list[RGBDFrame]
 ) -> tuple[Estimator, dict]:
     """Ours, as ``cfg`` sets it -> (estimator, the registration's record for metrics.json).
-    folder: the window (its intrinsics are the raw depth maps'); frames: its frames, loaded
-    (the registration is fitted to them)."""
-    intrinsics = folder.intrinsics
+    folder: the window (its intrinsics are the raw depth maps', its lens the colour camera's,
+    used where ``cfg.lens``); frames: its frames, loaded (the registration is fitted to them)."""
+    intrinsics = folder_intrinsics(folder, cfg.lens)
     reg, info = fit_registration(cfg, intrinsics, frames)
     matcher = _matcher(cfg)
     dc = cfg.depth
@@ -200,11 +225,15 @@ def make_estimator(
         raise ValueError(f"estimator must be reprojection or ku, got {cfg.estimator!r}")
     if cfg.mode not in MODES:
         raise ValueError(f"mode must be direct, chain or auto, got {cfg.mode!r}")
+    # The folder's lens is the colour camera's (the registration moves the depth onto the
+    # colour grid, not the lens): the colour intrinsics keep it.
+    colour = reg.colour_intrinsics(intrinsics)
+    colour = dataclasses.replace(colour, distortion=intrinsics.distortion)
     est = Estimator(
         matcher,
         depth_kwargs,
         cfg.ransac,
-        reg.colour_intrinsics(intrinsics),
+        colour,
         reg,
         intrinsics,
         cfg.mode,

@@ -128,7 +128,7 @@ def run_experiment(cfg: RelativePoseConf, out_dir: Path) -> dict:
     )
     if cfg.baseline:
         t0 = time.perf_counter()
-        base = baseline_estimator(folder).run(frames)
+        base = baseline_estimator(folder, cfg.lens).run(frames)
         errors["baseline"] = evaluate(base, refs)
         metrics["baseline"] = {
             "description": BASELINE_DESCRIPTION,
