@@ -72,6 +72,10 @@ class ReprojectionConf:
     # keypoints of frame k, frame k's depth at them as a weak prior.
     sigma_px: float = 0.5  # keypoint noise, pixels
     prior_sigma_rel: float = 0.0015  # σ/z of frame k's depth as a prior (strong: see docs)
+    # > 0: each match's prior σ grows with its image shift between the two frames,
+    # prior_sigma_rel · (1 + |Δuv| / prior_shift_px) (a depth error that varies over the image
+    # cancels only for points that stay put); 0 = one σ for every match
+    prior_shift_px: float = 0.0
     cauchy_px: float = 2.0  # scale of the Cauchy kernel on the pixel residual, pixels
     inlier_px: float = 3.0  # reprojection residual below which a match is an inlier, pixels
     iterations: int = 8  # Levenberg–Marquardt steps of each fit

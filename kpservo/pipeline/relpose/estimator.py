@@ -96,9 +96,10 @@ class Estimator:
         if self.reprojection is not None:
             pc = self.reprojection
             uv, ray = self.fit_pixels(m.kpts1)
+            shift = np.linalg.norm(uv - self.fit_pixels(m.kpts0)[0], axis=1)
             T, inl, ok = fit_pose_reprojection(
                 key, Pa, uv, np.where(vb & ray, zb, 0.0), va & ray, self.intrinsics,
-                prev if pc.use_prev else None, self.ransac, pc,
+                prev if pc.use_prev else None, self.ransac, pc, shift,
             )  # fmt: skip
             return T, int(inl.sum()), len(m), ok
         Pb, _ = back_project(m.kpts1, zb, self.intrinsics)

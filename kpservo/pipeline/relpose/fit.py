@@ -91,12 +91,15 @@ def fit_pose_reprojection(
     prev: np.ndarray | None,
     rc: RansacConf,
     pc: ReprojectionConf,
+    shift_px: np.ndarray | None = None,
 ):
     """estimate_pose_reprojection on padded arrays.
 
     P_ref: (N, 3) metres, 3D points of frame s; uv: (N, 2) pixels, their keypoints in frame k;
     z: (N,) metres, frame k's depth at uv (0 = none: the match still counts in the pixel fit);
-    valid: (N,) bool (P_ref has depth); prev: (4, 4) an extra start, or None.
+    valid: (N,) bool (P_ref has depth); prev: (4, 4) an extra start, or None; shift_px: (N,)
+    each match's image shift between the frames, pixels (``pc.prior_shift_px`` > 0: the prior's
+    σ of that match is ``pc.prior_sigma_rel · (1 + shift / pc.prior_shift_px)``).
     Returns (T (4, 4) float64 mapping frame-s points into frame k, inliers (N,), ok)."""
     n = P_ref.shape[0]
     m = _padded_rows(n)
@@ -106,12 +109,20 @@ def fit_pose_reprojection(
     vp = np.zeros(m, bool)
     Pp[:n], uvp[:n], zp[:n], vp[:n] = P_ref, uv, z, valid
     T0 = np.eye(4) if prev is None else prev
+    # The depth prior's σ/z (the cap of estimate_pose_reprojection's residual rule): one value,
+    # or one per match (its (N,) broadcasts against the points' depths).
+    prior = np.full(m, pc.prior_sigma_rel, np.float32)
+    if pc.prior_shift_px > 0 and shift_px is not None:
+        prior[:n] *= 1.0 + np.nan_to_num(np.asarray(shift_px), nan=0.0) / pc.prior_shift_px
+    noise = ReprojectionNoise(
+        jnp.float32(pc.sigma_px), jnp.asarray(prior), jnp.float32(pc.cauchy_px)
+    )
     res = _reprojection(
         key, jnp.asarray(Pp), jnp.asarray(uvp), jnp.asarray(zp), jnp.asarray(vp),
         jnp.asarray([intr.fx, intr.fy, intr.cx, intr.cy], jnp.float32),
         jnp.asarray(T0[:3, :3], jnp.float32), jnp.asarray(T0[:3, 3], jnp.float32),
         jnp.asarray(prev is not None),
-        ReprojectionNoise.default(pc.sigma_px, pc.prior_sigma_rel, pc.cauchy_px),
+        noise,
         jnp.float32(rc.threshold_m), jnp.float32(pc.inlier_px),
         num_hypotheses=rc.num_hypotheses, lo_iterations=rc.lo_iterations,
         min_inliers=rc.min_inliers, iterations=pc.iterations,
