@@ -3,7 +3,8 @@
 # (a typo or a wrong type fails at start-up). Defaults chosen by measurement on all three
 # windows in ../shared/data (redkitchen 300-349, 600-649, 900-949), judged on the worst of the
 # six per-window ratios to the baseline; the evidence is in docs/architecture.md
-# ("Relative pose on real frames").
+# ("Relative pose on real frames"). The lens and the candidates for TUM fr1/rpy's gap were
+# judged on all four windows at once ("Why ours lost translation on TUM fr1/rpy").
 defaults:
   - relative_pose_schema
   - _self_
@@ -53,6 +54,7 @@ ransac:
 reprojection:          # estimator=reprojection
   sigma_px: 0.5
   prior_sigma_rel: 0.0015 # frame k's depth as a strong prior (0.03 .. 0.0002 measured)
+  prior_shift_px: 0.0  # > 0: each match's prior sigma x (1 + image shift / this); off (docs: TUM)
   cauchy_px: 2.0
   inlier_px: 3.0
   iterations: 8

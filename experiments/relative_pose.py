@@ -9,7 +9,9 @@ relative to s is ``inv(pose_k) @ pose_s``).
 Estimators run side by side on the same frame pairs (``kpservo.pipeline.relpose``):
 
 - ``baseline``: SIFT + Lowe ratio 0.85 + nearest-pixel depth + 3-point RANSAC-Kabsch, colour
-  and depth taken as registered (what a plain pipeline does; fixed, not configurable);
+  and depth taken as registered (what a plain pipeline does; fixed, not configurable), with the
+  same lens model as ours (``lens``: the folder's ``camera-distortion.txt``; keypoints
+  undistorted before back-projection and the pixel fit, depth read at the raw pixel);
 - ``open3d``: Open3D's hybrid RGB-D odometry (``compute_rgbd_odometry`` with
   ``RGBDOdometryJacobianFromHybridTerm``), where the ``bench`` extra is installed; otherwise
   metrics.json says ``"open3d": {"available": false, "reason": ...}`` and the run goes on;
