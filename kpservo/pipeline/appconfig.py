@@ -25,7 +25,7 @@ from kpservo.sim.explore import ExploreConfig
 from kpservo.sim.tshape import TShapeConfig
 
 _EST = PoseEstimatorConfig()  # the estimator's defaults (written in pipeline/estimate.py only)
-_IDENT = IdentificationConfig()  # the identification's (pipeline/identification.py)
+_IDENT = IdentificationConfig()  # the identification's (pipeline/identification/config.py)
 
 
 @dataclasses.dataclass
