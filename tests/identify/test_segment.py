@@ -1,0 +1,109 @@
+"""Rigid-group segmentation (kpservo.identify.segment) on synthetic chains with known groups."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kpservo.identify.chains import make_chain
+from kpservo.identify.segment import SegmentConfig, segment_rigid_groups
+
+
+def adjusted_rand_index(truth: np.ndarray, pred: np.ndarray) -> float:
+    """ARI from its definition (L. Hubert and P. Arabie, J. Classification 2, 1985): pair
+    counts of the contingency table against their expectation under random labelling.
+    Unassigned predictions (−1) count as singletons, so they cost agreement."""
+    pred = pred.copy()
+    free = pred < 0
+    pred[free] = pred.max() + 1 + np.arange(free.sum())
+    _, a = np.unique(truth, return_inverse=True)
+    _, b = np.unique(pred, return_inverse=True)
+    table = np.zeros((a.max() + 1, b.max() + 1))
+    np.add.at(table, (a, b), 1)
+
+    def pairs(x):
+        return x * (x - 1) / 2
+
+    index = pairs(table).sum()
+    rows, cols = pairs(table.sum(1)).sum(), pairs(table.sum(0)).sum()
+    expected = rows * cols / pairs(len(truth))
+    return float((index - expected) / (0.5 * (rows + cols) - expected))
+
+
+def test_adjusted_rand_index_reference_values():
+    a = np.array([0, 0, 1, 1])
+    assert adjusted_rand_index(a, np.array([5, 5, 7, 7])) == pytest.approx(1.0)
+    # a worked value: truth {0,0,0,1,1,1}, prediction {0,0,1,1,2,2} -> ARI = 0.24242...
+    t6, p6 = np.array([0, 0, 0, 1, 1, 1]), np.array([0, 0, 1, 1, 2, 2])
+    assert adjusted_rand_index(t6, p6) == pytest.approx(8 / 33, abs=1e-12)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="acceptance not met yet: over-splits near joints and on narrow links (see "
+    "docs/architecture.md, 'Rigid-group segmentation')",
+)
+def test_segments_twenty_chains():
+    ari, exact = [], 0
+    for seed in range(20):
+        c = make_chain(np.random.default_rng(seed), num_links=2 + seed % 3)
+        s = segment_rigid_groups(c.P, c.visible)
+        ari.append(adjusted_rand_index(c.labels, s.labels))
+        exact += s.num_groups == c.R.shape[0]
+    assert min(ari) >= 0.95 and exact >= 19, (ari, exact)
+
+
+def test_two_link_chain_groups_and_poses():
+    c = make_chain(np.random.default_rng(0), num_links=2)
+    s = segment_rigid_groups(c.P, c.visible)
+    assert adjusted_rand_index(c.labels, s.labels) >= 0.95
+    assert s.num_groups == 3
+    assert not s.moving[0] and s.moving[1:].all()  # static first
+    # each found group against the true group holding most of its members: the displacement
+    # of those members' true frame-0 points under the found pose vs the true pose
+    for g in range(s.num_groups):
+        m = s.labels == g
+        truth = np.bincount(c.labels[m]).argmax()
+        X = np.nanmean(
+            np.einsum("kba,knb->kna", c.R[truth], c.P[:, m] - c.t[truth][:, None]), axis=0
+        )
+        pred = np.einsum("kab,nb->kna", s.R[g], X) + s.t[g][:, None]
+        true = np.einsum("kab,nb->kna", c.R[truth], X) + c.t[truth][:, None]
+        err = np.linalg.norm(pred - true, axis=2)
+        assert np.median(err) < 0.02, (g, np.median(err))
+
+
+def test_nothing_moves_is_an_error():
+    c = make_chain(np.random.default_rng(1), num_links=2, outlier_rate=0.0)
+    still = np.where(c.visible[..., None], np.broadcast_to(c.P[:1], c.P.shape), np.nan)
+    rng = np.random.default_rng(2)
+    noisy = still * (1 + 0.02 * rng.normal(size=still.shape[:2] + (1,)))
+    vis = np.ones(c.visible.shape, bool)
+    with pytest.raises(ValueError, match="nothing moves"):
+        segment_rigid_groups(noisy, vis)
+
+
+def test_bad_shapes_are_errors():
+    P = np.zeros((10, 5, 3))
+    with pytest.raises(ValueError, match=r"P must be \(T, N, 3\)"):
+        segment_rigid_groups(np.zeros((10, 5, 2)), np.ones((10, 5), bool))
+    with pytest.raises(ValueError, match="visible must be"):
+        segment_rigid_groups(P, np.ones((10, 4), bool))
+    with pytest.raises(ValueError, match="visible must be bool"):
+        segment_rigid_groups(P, np.ones((10, 5)))
+    with pytest.raises(ValueError, match="at least 3 keypoints"):
+        segment_rigid_groups(np.ones((10, 2, 3)), np.ones((10, 2), bool))
+    with pytest.raises(ValueError, match="min_group_size"):
+        SegmentConfig(min_group_size=2)
+
+
+def test_too_small_rigid_group_is_an_error():
+    # a 2-link chain whose second link keeps only 2 keypoints: it moves like no group
+    c = make_chain(
+        np.random.default_rng(0), num_links=2, outlier_rate=0.0, short_track_fraction=0.0
+    )
+    keep = np.flatnonzero(c.labels != 2)
+    two = np.flatnonzero(c.labels == 2)[:2]
+    idx = np.concatenate([keep, two])
+    with pytest.raises(ValueError, match="cannot support a group"):
+        segment_rigid_groups(c.P[:, idx], c.visible[:, idx])
