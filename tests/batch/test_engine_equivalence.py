@@ -50,7 +50,13 @@ def runs():
     assert fast.world.physics == "chain"
     out_fast = fast.run(keys, params)
     mp = pytest.MonkeyPatch()
-    mp.setattr(kernels_module, "ransac_kabsch", _ransac_reference.ransac_kabsch)
+
+    # The reference predates the static ``scoring``/``unroll`` switches (how the program is laid
+    # out, not what it computes): it is called without them.
+    def reference(*args, scoring=None, unroll=None, **kwargs):
+        return _ransac_reference.ransac_kabsch(*args, **kwargs)
+
+    mp.setattr(kernels_module, "ransac_kabsch", reference)
     try:
         today = make_engine(EngineConfig(**{**CONFIG.__dict__, "physics": "mjx"}), devices=1)
         assert today.world.physics == "mjx"
