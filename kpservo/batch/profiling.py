@@ -57,10 +57,10 @@ def hlo_counts(text: str) -> dict:
 
 # Primitives that must not appear inside one engine step: library linear algebra (cuSOLVER /
 # cuBLAS calls, several kernels each) and data-dependent control flow (a ``while`` whose trip
-# count the compiler cannot know tests its condition on the host on GPU: a device-to-host copy
-# and a sync per iteration; a ``cond`` copies its predicate likewise). Loops of a static trip
-# count are ``scan`` in the jaxpr (``fori_loop`` with Python bounds) and are allowed: XLA knows
-# their trip count and runs the body that many times without asking the host.
+# count the compiler cannot know, a ``cond``: each copies its predicate to the host and waits).
+# Loops of a static trip count (``scan``; ``fori_loop`` with Python bounds) are allowed: they
+# keep the program small. They are not free on a GPU either (an H100 profile shows a predicate
+# copy per iteration, docs/engine_speed.md), which the kernel count measured there shows.
 FORBIDDEN_IN_STEP = frozenset(
     {"lu", "triangular_solve", "cholesky", "eigh", "svd", "qr", "lu_pivots_to_permutation",
      "schur", "eig", "while", "cond"}

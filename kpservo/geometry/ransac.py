@@ -363,7 +363,8 @@ def ransac_kabsch(
         best_cost = jnp.where(accept, c_new, best_cost)
         return R, t, best_cost, jnp.where(accept, m_new, moments), fit.ok
 
-    # A loop of known trip count (one copy of the solver in the program; no host sync on GPU).
+    # A loop of known trip count: one copy of the solver in the program (written out, the
+    # step compiled too long on an H100; as a loop each round costs a predicate copy there).
     carry = (R, t, best_cost, moments, jnp.zeros((), bool))
     R, t, best_cost, moments, fit_ok = jax.lax.fori_loop(
         0, int(lo_iterations) + 1, refit, carry, unroll=bool(unroll)

@@ -12,7 +12,8 @@ through loses its pull, where under Huber it keeps a bounded one) and the curren
 (where valid) as a weak prior that only keeps the pose from sliding along the rays of a
 near-planar point set. Levenberg–Marquardt with
 Marquardt's diagonal scaling, a fixed number of steps (static), updated on the left about the
-centroid of the moved points, Jacobians by forward-mode autodiff (6 columns). Planar PnP has two
+centroid of the moved points, normal equations from the analytic Jacobian (one pass over the
+points per step; the 6×6 solve unrolled, no library call). Planar PnP has two
 nearby minima near fronto-parallel views, so several starts (e.g. the previous frame's pose and
 the RANSAC-KU pose) are refined and the one of lowest cost is kept.
 (Reprojection-error pose refinement: Hartley & Zisserman, Multiple View Geometry, Sec. 7.2;
@@ -234,7 +235,7 @@ def refine_pose_reprojection(
                 pick(g_new, g),
             )
 
-        # A fixed number of steps (a loop of known trip count: no host sync on GPU). Each step
+        # A fixed number of steps (a loop of known trip count; ``unroll`` writes it out). Each step
         # is one pass over the points at the candidate, giving its cost and, if it is kept,
         # the next step's normal equations; a rejected candidate leaves (A, g), as recomputing
         # them at the unchanged pose would.
