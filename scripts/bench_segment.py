@@ -19,23 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from kpservo.identify.chains import make_chain
-from kpservo.identify.segment import segment_rigid_groups
-
-
-def _ari(truth: np.ndarray, pred: np.ndarray) -> float:
-    """Adjusted Rand index (Hubert & Arabie 1985); −1 predictions count as singletons."""
-    pred = pred.copy()
-    free = pred < 0
-    pred[free] = pred.max() + 1 + np.arange(free.sum())
-    _, a = np.unique(truth, return_inverse=True)
-    _, b = np.unique(pred, return_inverse=True)
-    table = np.zeros((a.max() + 1, b.max() + 1))
-    np.add.at(table, (a, b), 1)
-    index = (table * (table - 1) / 2).sum()
-    rows = (table.sum(1) * (table.sum(1) - 1) / 2).sum()
-    cols = (table.sum(0) * (table.sum(0) - 1) / 2).sum()
-    expected = rows * cols / (len(truth) * (len(truth) - 1) / 2)
-    return float((index - expected) / (0.5 * (rows + cols) - expected))
+from kpservo.identify.segment import adjusted_rand_index, segment_rigid_groups
 
 
 def main() -> None:
@@ -61,7 +45,7 @@ def main() -> None:
         "acceptance_s": 5.0,
         "num_groups": int(seg.num_groups),
         "true_groups": int(chain.R.shape[0]),
-        "ari": _ari(chain.labels, seg.labels),
+        "ari": adjusted_rand_index(chain.labels, seg.labels),
         "load_avg_before": load_before,
         "load_avg_after": os.getloadavg(),
         "cpu_count": os.cpu_count(),

@@ -411,3 +411,24 @@ def _finish(P, vis, cfg, fitter, groups, f_id, count) -> Segmentation:
         fit_fraction[m] = frac[m]
         R[g], t[g], ok[g] = Rg, tg, okg
     return Segmentation(labels, len(order), R, t, ok, moving[order], points0, fit_fraction)
+
+
+def adjusted_rand_index(truth: np.ndarray, pred: np.ndarray) -> float:
+    """ARI from its definition (L. Hubert and P. Arabie, J. Classification 2, 1985): pair
+    counts of the contingency table against their expectation under random labelling.
+    Unassigned predictions (−1) count as singletons, so they cost agreement."""
+    pred = pred.copy()
+    free = pred < 0
+    pred[free] = pred.max() + 1 + np.arange(free.sum())
+    _, a = np.unique(truth, return_inverse=True)
+    _, b = np.unique(pred, return_inverse=True)
+    table = np.zeros((a.max() + 1, b.max() + 1))
+    np.add.at(table, (a, b), 1)
+
+    def pairs(x):
+        return x * (x - 1) / 2
+
+    index = pairs(table).sum()
+    rows, cols = pairs(table.sum(1)).sum(), pairs(table.sum(0)).sum()
+    expected = rows * cols / pairs(len(truth))
+    return float((index - expected) / (0.5 * (rows + cols) - expected))
