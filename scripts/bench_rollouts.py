@@ -329,7 +329,9 @@ class EngineBench:
         b0 = max(n, ident_worlds - ident_worlds % n)
         self.ident = self.engine.identify_oracle(jax.random.split(jax.random.key(1), b0), params)
 
-    def rate(self, b: int, steps: int, repeats: int) -> dict:
+    def rate(self, b: int, steps: int, repeats: int, count_kernels: bool = False) -> dict:
+        """Steps/s of B worlds (chunks of ``steps``, median of ``repeats``), the chunk's first
+        call (compile + run) and, with ``count_kernels`` on a GPU, device kernels per step."""
         eng = self.engine
         ident = _tile(self.ident, b)
         keys = jax.random.split(jax.random.key(2), b)
@@ -344,6 +346,20 @@ class EngineBench:
             carry = eng.advance(problem, carry, steps)
             jax.block_until_ready(carry)
             ts.append(time.perf_counter() - t0)
+        kernels = None
+        if count_kernels and jax.default_backend() != "cpu":
+            from kpservo.batch.profiling import traced_kernels
+
+            state = {"carry": carry}
+
+            def chunk():
+                state["carry"] = eng.advance(problem, state["carry"], steps)
+                return state["carry"]
+
+            ev = traced_kernels(chunk)
+            carry = state["carry"]
+            kernels = {"per_step": len(ev) / steps, "device_busy_us_per_step": sum(
+                us for _, us in ev) / steps}  # fmt: skip
         metrics = eng.finish(problem, carry)
         t = statistics.median(ts)
         return {
@@ -353,6 +369,7 @@ class EngineBench:
             "median_chunk_s": t,
             "steps_per_s": b * steps / t,
             "first_call_s": compile_s,
+            "kernels": kernels,
             "finite": bool(np.all(np.isfinite(np.asarray(metrics.final_error_t_m)))),
         }
 
@@ -446,6 +463,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, few repeats (smoke run)")
     ap.add_argument("--max-batch", type=int, default=None, help="largest B (CPU 4096, GPU 16384)")
+    ap.add_argument("--batches", default=None, help="B values, comma-separated (default 1, 4, …)")
     ap.add_argument("--steps", type=int, default=None, help="control steps per timed chunk")
     ap.add_argument("--repeats", type=int, default=None, help="timed chunks (median)")
     ap.add_argument("--baseline-steps", type=int, default=None)
@@ -474,7 +492,9 @@ def main(argv=None) -> int:
     repeats = args.repeats or (3 if quick else 5)
     base_steps = args.baseline_steps or (30 if quick else 200)
     batches = [b for b in (1, 4, 16, 64, 256, 1024, 4096, 16384) if b <= max_b]
-    if quick:
+    if args.batches:
+        batches = [int(b) for b in args.batches.split(",")]
+    elif quick:
         batches = [b for b in batches if b in (1, 16, 256, 1024)]
 
     world = dataclasses.replace(EngineConfig().world, substeps=args.substeps)
@@ -500,15 +520,17 @@ def main(argv=None) -> int:
         f"\nengine (N={config.num_keypoints}, H={config.num_hypotheses}, "
         f"substeps={config.substeps}), chunks of {steps} steps, median of {repeats}"
     )
-    print(f"{'B':>6} {'steps/s':>12} {'× loop':>8} {'first call s':>13}")
+    print(f"{'B':>6} {'steps/s':>12} {'× loop':>8} {'first call s':>13} {'kernels/step':>13}")
     rows = []
     for b in batches:
-        r = bench.rate(b, steps, repeats)
+        # Kernels per step (a profiler trace of one more chunk) at the smallest and largest B.
+        r = bench.rate(b, steps, repeats, count_kernels=b in (batches[0], batches[-1]))
         r["ratio_vs_loop"] = r["steps_per_s"] / base_rate
         rows.append(r)
+        kern = f"{r['kernels']['per_step']:.1f}" if r["kernels"] else "-"
         print(
             f"{b:>6} {_fmt_rate(r['steps_per_s']):>12} {r['ratio_vs_loop']:>8.1f} "
-            f"{r['first_call_s']:>13.1f}"
+            f"{r['first_call_s']:>13.1f} {kern:>13}"
         )
     # The machine is shared: measure the baseline again after the engine and keep the faster
     # of the two (the conservative ratio).

@@ -6,7 +6,12 @@ A case is ``KIND:ARG:...``:
 - ``ransac:SCORING:B``: ``vmap(ransac_kabsch)`` over B problems (N = 128, H = 128, 30 %
   outliers), scoring "fused", "expanded" or "auto";
 - ``advance:ESTIMATOR:B:STEPS[:FIELD=VALUE...]``: the engine's servo chunk (``Engine.advance``)
-  of STEPS control steps at B worlds (``EngineConfig(estimator=ESTIMATOR, FIELD=VALUE)``).
+  of STEPS control steps at B worlds (``EngineConfig(estimator=ESTIMATOR, FIELD=VALUE)``);
+- ``piece:NAME:ESTIMATOR:B[:FIELD=VALUE...]``: lower and compile ONE program (no run) from
+  abstract inputs, to find which part of an entry point compiles slowly: NAME is an entry point
+  (``identify``, ``identify_oracle``, ``servo_init``, ``advance1``) or a part of ``servo_init``
+  (``init_observe``, ``init_estimate``, ``init_reset``). Reports lower/compile seconds and the
+  compiled program's fusion count.
 
 For each: first call (trace + compile + run) in seconds, median of ``--repeats`` runs after it,
 device kernels per call (``jax.profiler`` trace) and, with ``--dump DIR``, XLA's optimised HLO
@@ -57,24 +62,23 @@ def run_case(case: str, repeats: int) -> dict:
         Q = jnp.where(out_mask[..., None], Q + 0.1, Q)
         valid = jnp.ones((b, n), bool)
         keys = jax.random.split(k4, b)
+        # ``ransac:SCORING:B:traced``: the threshold a per-problem input, as in the engine.
+        thr = jnp.full((b,), 0.02) if rest[2:] == ["traced"] else None
         fn = jax.jit(
             jax.vmap(
-                lambda k, p, q, v: ransac_kabsch(
-                    k, p, q, v, num_hypotheses=h, threshold=0.02, scoring=scoring
-                )
+                lambda k, p, q, v, t: ransac_kabsch(
+                    k, p, q, v, num_hypotheses=h, threshold=0.02 if t is None else t,
+                    scoring=scoring,
+                ),
+                in_axes=(0, 0, 0, 0, None if thr is None else 0),
             )
-        )
-        args = (keys, P, Q, valid)
+        )  # fmt: skip
+        args = (keys, P, Q, valid, thr)
     elif kind == "advance":
         from kpservo.batch import EngineConfig, make_engine, make_params
 
         estimator, b, steps = rest[0], int(rest[1]), int(rest[2])
-        # Further fields KEY=VALUE set EngineConfig fields (ints and 0/1 for booleans).
-        extra = {}
-        for kv in rest[3:]:
-            k, v = kv.split("=")
-            kind_ = type(getattr(EngineConfig, k))
-            extra[k] = bool(int(v)) if kind_ is bool else kind_(v)
+        extra = _config_fields(rest[3:], EngineConfig)  # further KEY=VALUE: EngineConfig fields
         t_setup = time.perf_counter()
         eng = make_engine(EngineConfig(estimator=estimator, **extra), devices=1)
         params = make_params()
@@ -92,6 +96,8 @@ def run_case(case: str, repeats: int) -> dict:
 
         args = (problem,)
         out["steps"] = steps
+    elif kind == "piece":
+        return out | compile_piece(rest[0], rest[1], int(rest[2]), rest[3:])
     else:
         raise SystemExit(f"unknown case kind {kind!r} in {case!r}")
     t0 = time.perf_counter()
@@ -116,6 +122,92 @@ def run_case(case: str, repeats: int) -> dict:
     return out
 
 
+def _config_fields(pairs, config_type) -> dict:
+    """``["FIELD=VALUE", ...]`` -> EngineConfig overrides (ints, floats, strings, 0/1 booleans)."""
+    extra = {}
+    for kv in pairs:
+        k, v = kv.split("=")
+        kind_ = type(getattr(config_type, k))
+        extra[k] = bool(int(v)) if kind_ is bool else kind_(v)
+    return extra
+
+
+def compile_piece(name: str, estimator: str, b: int, pairs) -> dict:
+    """Lower + compile one program of B worlds from abstract inputs -> {lower_s, compile_s, ...}."""
+    import jax
+    import jax.numpy as jnp
+
+    from kpservo.batch import EngineConfig, make_engine
+    from kpservo.batch import kernels as kmod
+    from kpservo.geometry import Pose
+
+    eng = make_engine(EngineConfig(estimator=estimator, **_config_fields(pairs, EngineConfig)), 1)
+    kern, cfg = eng.kernels, eng.config
+    keys, params = eng._prepare(jax.random.split(jax.random.key(0), b), None)
+    ident = jax.eval_shape(jax.vmap(kern.identify_oracle), keys, params)
+
+    def init_observe(key, ident, params):
+        k_start, k_goal, k_sw, k_gobs, k_gr, k_loop = jax.random.split(key, 6)
+        T_goal = kern.world.pose_from_q(ident.T_cam_W, kern._draw_joint(k_goal))
+        obs0 = kern.observer.init(cfg.num_keypoints, jax.random.wrap_key_data(ident.camera_key))
+        return kern.observer.full(k_gobs, params.profile, T_goal, ident.body_points, obs0)[:3]
+
+    def init_estimate(key, ident, params, obs_g):
+        eye = Pose(jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32))
+        no = jnp.zeros((), bool)
+        return kern.estimate(key, ident.P0, ident.valid0, obs_g, params.ransac_threshold_m, eye,
+                             no, params.profile.pixel_sigma_px)  # fmt: skip
+
+    def init_reset(key, ident, params):
+        state = kern.world.reset(key, qpos=kern._draw_joint(key), T_cam_W=ident.T_cam_W)
+        return kmod._pose_error(kern.world.body_pose_cam(state), ident.T_cam_W)
+
+    if name in ("identify", "identify_oracle"):
+        fn, args = getattr(kern, name), (keys, params)
+    elif name in ("servo_init", "init_observe", "init_reset"):
+        fn = {"servo_init": kern.servo_init, "init_observe": init_observe,
+              "init_reset": init_reset}[name]  # fmt: skip
+        args = (keys, ident, params)
+    elif name == "init_estimate":
+        obs = jax.eval_shape(jax.vmap(init_observe), keys, ident, params)
+        fn, args = init_estimate, (keys, ident, params, obs)
+    elif name == "advance1":
+        problem, carry = jax.eval_shape(jax.vmap(kern.servo_init), keys, ident, params)
+        fn, args = (lambda p, c: kern.advance(p, c, 1)), (problem, carry)
+    else:
+        raise SystemExit(f"unknown piece {name!r}")
+    t0 = time.perf_counter()
+    lowered = jax.jit(jax.vmap(fn)).lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    text = compiled.as_text() or ""
+    ops = (("fusions", "fusion"), ("custom_calls", "custom-call"), ("whiles", "while"))
+    counts = {k: text.count(f" {op}(") for k, op in ops}
+    return {"lower_s": t1 - t0, "compile_s": t2 - t1, **counts}
+
+
+def slow_fusion_text(dump: Path, stderr: str) -> str:
+    """The optimised-HLO computation of each fusion that XLA's slow-compile alarm names."""
+    import re
+
+    names = sorted(set(re.findall(r"\b([A-Za-z_]*fusion[\w.]*\d)", stderr)))
+    if not names or not dump.is_dir():
+        return ""
+    files = sorted(dump.glob("*.txt"), key=lambda f: -f.stat().st_size)
+    out = []
+    for f in files[:6]:
+        hlo = f.read_text()
+        for n in names:
+            m = re.search(rf"^\s*%?{re.escape(n)} = (.*?) fusion\(.*?calls=%?([\w.\-]+)", hlo, re.M)
+            if not m:
+                continue
+            callee = m.group(2)
+            c = re.search(rf"^%?{re.escape(callee)} .*?^}}", hlo, re.M | re.S)
+            out.append(f"// {f.name}: {n} -> {m.group(1)[:300]}\n" + (c.group(0) if c else ""))
+    return "\n\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("cases", nargs="*")
@@ -137,7 +229,9 @@ def main(argv=None) -> int:
             d.mkdir(parents=True, exist_ok=True)
             env["XLA_FLAGS"] = (
                 env.get("XLA_FLAGS", "") + f" --xla_dump_to={d} --xla_dump_hlo_as_text"
-                " --xla_dump_hlo_pass_re=^$"
+                # After the pass that names fusions (input_reduce_fusion.N, as the alarm says),
+                # which runs before code generation: there even when the compile times out.
+                " --xla_dump_hlo_pass_re=" + os.environ.get("DUMP_PASS_RE", "rename")
             )
         t0 = time.perf_counter()
         cmd = [sys.executable, __file__, "--child", case, "--repeats", str(args.repeats)]
@@ -145,14 +239,23 @@ def main(argv=None) -> int:
             p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.limit)
             res = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
             row = json.loads(res[-1][7:]) if res else {"case": case, "error": p.stderr[-2000:]}
+            err = p.stderr
         except subprocess.TimeoutExpired as e:
+            err = (e.stderr or b"").decode()
             part = [ln for ln in (e.stdout or b"").decode().splitlines() if '"partial"' in ln]
             row = {"case": case, "timed_out_s": args.limit}
-            # XLA's slow-compile alarm (which fusion) goes to stderr: keep its end.
-            row["stderr_tail"] = (e.stderr or b"").decode()[-1500:]
             if part:
                 row.update(json.loads(part[-1])["partial"])
+        # XLA's slow-compile alarms (which fusion, how long) go to stderr: keep them.
+        alarms = [ln for ln in err.splitlines() if "slow" in ln.lower() or "took" in ln]
+        if alarms:
+            row["alarms"] = alarms[-20:]
         row["wall_s"] = time.perf_counter() - t0
+        if args.dump and "alarms" in row:
+            text = slow_fusion_text(d, "\n".join(row["alarms"]))
+            if text:
+                (d / "slow_fusions.txt").write_text(text)
+                row["slow_fusions_file"] = str(d / "slow_fusions.txt")
         rows.append(row)
         print(json.dumps(row), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -88,7 +88,8 @@ class EngineConfig:
     # T-shape does), else mjx.step; "mjx" forces mjx.step (kpservo.sim.mjx_world, PHYSICS).
     physics: str = "auto"
     # RANSAC's hypothesis scoring (geometry.ransac.score_hypotheses): "auto" = the expanded
-    # GEMM form on CPU and the fused direct form elsewhere; "fused"/"expanded" force one.
+    # GEMM form (on CPU and GPU: the fused form compiles for minutes on an H100 at B >= 4096);
+    # "fused"/"expanded" force one.
     scoring: str = "auto"
     # The fixed-count loops inside a step (RANSAC's refits, the LM steps) written out (True) or
     # kept as loops of known trip count (False): fewer kernels against a larger program.

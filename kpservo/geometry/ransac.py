@@ -227,15 +227,21 @@ def _residuals_sq(R, t, Pc, Qc):
 def score_fused(Rh, th, Pc, Qc, vf, tau_sq):
     """MSAC costs (H,) of poses Rh (H, 3, 3), th (H, 3) on centred points Pc, Qc (N, 3)
     (weights vf (N,)): the direct residual and the truncated sum in one expression, so XLA
-    emits one reduction fusion and never stores (H, N). The GPU form."""
+    emits one reduction fusion and never stores (H, N).
+
+    Not the default anywhere: on an H100 (XLA of JAX 0.11.2), with the threshold a traced
+    value as the engine passes it, this reduction fusion takes minutes to compile at B ≥ 4096
+    worlds (XLA's slow-compile alarm; not done in 150 s, ``scripts/gpu_probe.py
+    ransac:fused:16384:traced``), while the expanded form compiles in seconds."""
     return jnp.sum(jnp.minimum(_residuals_sq(Rh, th, Pc, Qc), tau_sq) * vf[None, :], axis=1)
 
 
 def score_expanded(Rh, th, Pc, Qc, vf, tau_sq):
     """The same costs through the expanded residual as one (H, 16) × (16, N) product
-    (``residual_features``): a GEMM, then a reduction over (H, N). The CPU form: XLA:CPU runs
-    the fused reduction of ``score_fused`` as scalar loops, several times slower than Eigen's
-    GEMM here; on GPU the GEMM writes (B, H, N) through memory, which the fused form avoids."""
+    (``residual_features``): a GEMM, then a reduction over (H, N). The default on every
+    platform: XLA:CPU runs the fused reduction of ``score_fused`` as scalar loops, several
+    times slower than Eigen's GEMM, and XLA:GPU compiles the fused form for minutes at large
+    batch (see ``score_fused``)."""
     feats, base = residual_features(Pc, Qc)
     coefs = jax.vmap(residual_coefficients)(Rh, th)  # (H, 16)
     r2 = base[None, :] + jnp.einsum("hf,nf->hn", coefs, feats, precision=_HIGHEST)
@@ -246,17 +252,12 @@ SCORINGS = ("auto", "fused", "expanded")
 
 
 def score_hypotheses(Rh, th, Pc, Qc, vf, tau_sq, scoring: str = "auto"):
-    """MSAC costs (H,). ``scoring`` (static): "fused", "expanded", or "auto" =
-    ``score_expanded`` when compiled for the CPU and ``score_fused`` elsewhere (chosen at
-    lowering by ``lax.platform_dependent``; equal up to float32 rounding,
-    tests/geometry/test_ransac.py)."""
+    """MSAC costs (H,). ``scoring`` (static): "fused", "expanded", or "auto" (=
+    ``score_expanded``, measured the better one on CPU and GPU; the two are equal up to
+    float32 rounding, tests/geometry/test_ransac.py)."""
     if scoring == "fused":
         return score_fused(Rh, th, Pc, Qc, vf, tau_sq)
-    if scoring == "expanded":
-        return score_expanded(Rh, th, Pc, Qc, vf, tau_sq)
-    return jax.lax.platform_dependent(
-        Rh, th, Pc, Qc, vf, tau_sq, cpu=score_expanded, default=score_fused
-    )
+    return score_expanded(Rh, th, Pc, Qc, vf, tau_sq)
 
 
 def _evaluate(R, t, Pc, Qc, valid, vf, tau_sq):
