@@ -37,6 +37,9 @@ class WorldConf:
     width: int = 640  # pixels
     height: int = 400  # pixels
     fovy_deg: float = 35.0  # vertical field of view; 35° makes the T ~130 px wide at 1 m
+    lens_model: str = "brown_conrady"  # "brown_conrady" or "fisheye" (kpservo.lens)
+    # the lens the frames are rendered through, OpenCV's order ([] = pinhole; sim.camera.LensWarp)
+    lens_coeffs: list[float] = field(default_factory=list)
     camera_distance_m: float = 1.0  # camera to plane centre
     tilt_deg: float | None = None  # plane tilt vs the optical axis (None: drawn ≤ max_tilt_deg)
     max_tilt_deg: float = 30.0
@@ -61,6 +64,7 @@ class WorldConf:
         if self.name != "tshape":
             raise ValueError(f"world.name={self.name!r}: only 'tshape' is simulated here")
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+        kw["lens_coeffs"] = tuple(self.lens_coeffs)
         return TShapeConfig(**kw)
 
 
