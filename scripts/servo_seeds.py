@@ -4,12 +4,15 @@ Each seed draws a plane orientation, a start and a goal; the full pixel-level pi
 (identification, SIFT goal/start matching, anchored-LK servo) beside the ground-truth-pose
 controller on the same scene, and the identification's per-frame pose error against the truth
 (rotation about the plane normal, tilt, in-plane translation) is pooled over the seeds. The
-world is one of conf/world/ (its YAML, as the apps read it). Writes
-results/servo_seeds_<world>_<refine>.json.
+world is one of conf/world/ (its YAML, as the apps read it). With ``--ignore-lens`` the frames
+are still rendered through the world's lens but the pipeline is handed the pinhole intrinsics
+(``tshape_run.LensIgnored``), as by a user who forgot the lens model. Writes
+results/servo_seeds_<world>_<refine>[_nolens].json.
 
     python scripts/servo_seeds.py --seeds 20                          # world tshape_oakd
     python scripts/servo_seeds.py --seeds 20 --world tshape_correlated
     python scripts/servo_seeds.py --seeds 20 --world tshape           # i.i.d. depth noise
+    python scripts/servo_seeds.py --seeds 20 --world tshape_oakd_barrel [--ignore-lens]
 """
 
 from __future__ import annotations
@@ -57,6 +60,10 @@ def main() -> None:
         "--tol-t-mm", type=float, default=5.0, help="acceptance: true translation error"
     )
     ap.add_argument("--tol-r-deg", type=float, default=1.0, help="acceptance: true rotation error")
+    ap.add_argument(
+        "--ignore-lens", action="store_true",
+        help="render through the world's lens but give the pipeline the pinhole intrinsics",
+    )  # fmt: skip
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
 
@@ -69,7 +76,8 @@ def main() -> None:
         try:
             run = run_tshape(world, IdentificationConfig(estimator=est, seed=seed,
                                                        reference_passes=args.reference_passes),
-                             ServoConfig(estimator=est, seed=seed))  # fmt: skip
+                             ServoConfig(estimator=est, seed=seed),
+                             ignore_lens=args.ignore_lens)  # fmt: skip
         except (ValueError, RuntimeError) as exc:  # a failed scene is a failed row, not a crash
             row = {"seed": seed, "error": f"{type(exc).__name__}: {exc}", "success": False,
                    "dims_correct": False, "wall_s": time.perf_counter() - t0}  # fmt: skip
@@ -113,8 +121,11 @@ def main() -> None:
         vals = [r[k] for r in rows if k in r]
         return float(np.median(vals)) if vals else float("nan")
 
+    lens = world_config(args.world).intrinsics().distortion
     summary = {
         "world": args.world,
+        "lens": None if lens.is_identity else {"model": lens.model, "coeffs": list(lens.coeffs)},
+        "ignore_lens": args.ignore_lens,
         "refine": args.refine,
         "reference_passes": args.reference_passes,
         "seeds": args.seeds,
@@ -135,7 +146,8 @@ def main() -> None:
     summary["ratio_r_vs_gt"] = summary["median_final_r_deg"] / max(
         summary["gt_median_final_r_deg"], 1e-9
     )
-    out = args.out or REPO / "results" / f"servo_seeds_{args.world}_{args.refine}.json"
+    suffix = "_nolens" if args.ignore_lens else ""
+    out = args.out or REPO / "results" / f"servo_seeds_{args.world}_{args.refine}{suffix}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"summary": summary, "rows": rows}, indent=2))
     print(json.dumps(summary, indent=2))

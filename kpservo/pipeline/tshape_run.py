@@ -18,6 +18,7 @@ import numpy as np
 from kpservo.geometry import so3
 from kpservo.pipeline.identification import Identification, IdentificationConfig, run_identification
 from kpservo.pipeline.servo import Servo, ServoConfig, ServoResult, run_gt_servo
+from kpservo.rgbd import Intrinsics, RGBDFrame
 from kpservo.sim.explore import ExploreConfig, explore
 from kpservo.sim.tshape import TShapeConfig, TShapeWorld
 
@@ -51,6 +52,27 @@ class TShapeRun:
     gt_final_error: dict | None
     timings: dict
     ident_pose_error: dict | None = None  # per-frame errors (identification_pose_errors)
+
+
+class LensIgnored:
+    """An ``RGBDSource`` that shows ``inner``'s frames, pixels untouched (still as its lens
+    recorded them), labelled with the pinhole part of its intrinsics only: what the pipeline is
+    handed by a user who forgot the camera's lens model. Everything downstream (depth
+    back-projection, the estimators' reprojection fits) then treats raw pixels as ideal ones."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self._intrinsics = inner.intrinsics.pinhole()
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._intrinsics
+
+    def capture(self) -> RGBDFrame:
+        return dataclasses.replace(self.inner.capture(), intrinsics=self._intrinsics)
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 def identification_pose_errors(
@@ -139,15 +161,22 @@ def run_tshape(
     scene_cfg: SceneConfig | None = None,
     identification: Identification | str | Path | None = None,
     gt_baseline: bool = True,
+    ignore_lens: bool = False,
     logger=None,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> TShapeRun:
-    """One scene end to end. ``identification`` reuses a saved identification (same world)."""
+    """One scene end to end. ``identification`` reuses a saved identification (same world).
+
+    ``ignore_lens``: the frames are still rendered through the world's lens, but every stage
+    of the pipeline (identification, goal/start matching, the servo's estimator) sees them
+    through ``LensIgnored``, i.e. with the pinhole intrinsics. Ground truth is unaffected.
+    """
     explore_cfg = explore_cfg or ExploreConfig(dt_s=world_cfg.dt_s)
     scene_cfg = scene_cfg or SceneConfig()
     timings: dict[str, float] = {}
     ident_err = None
     with TShapeWorld(world_cfg) as world:
+        camera = LensIgnored(world) if ignore_lens else world  # what the pipeline sees
         points_body = world.top_face_points(200, seed=1)
         world.reset(qpos=np.zeros(3))
         T_ref = world.body_pose_cam()
@@ -165,7 +194,7 @@ def run_tshape(
                 counter[0] += 1
 
             ident, _ = run_identification(
-                world, world, commands, world_cfg.dt_s, ident_cfg,
+                camera, world, commands, world_cfg.dt_s, ident_cfg,
                 progress=(lambda k, n: progress("identification", k, n)) if progress else None,
                 on_frame=on_frame,
             )  # fmt: skip
@@ -178,7 +207,7 @@ def run_tshape(
 
         q_start, q_goal = draw_start_goal(world, world_cfg.seed, scene_cfg)
         world.reset(qpos=q_goal)
-        goal_frame = world.capture()
+        goal_frame = camera.capture()
         T_goal = world.body_pose_cam()
 
         t0 = time.perf_counter()
@@ -194,7 +223,7 @@ def run_tshape(
                 logger.frame("servo_step", k, frame, q=rec["q"], q_goal=q_star)
 
         result = servo.run(
-            world, world, q_star, truth=truth, on_step=on_step,
+            camera, world, q_star, truth=truth, on_step=on_step,
             progress=(lambda k, n: progress("servo", k, n)) if progress else None,
         )  # fmt: skip
         final = dict(zip(("translation_m", "rotation_deg"), truth(), strict=True))
