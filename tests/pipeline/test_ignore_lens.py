@@ -91,7 +91,7 @@ def short_identifications():
     return {"lens": _identify(cfg, False), "ignored": _identify(cfg, True)}
 
 
-@pytest.mark.slow  # ~35 s here: two identifications and the estimator's first compile
+@pytest.mark.slow  # ~25 s here (two identifications, the estimator's first compile)
 def test_ignoring_the_lens_costs_rotation_accuracy_and_shrinks_in_plane_motion(
     short_identifications,
 ):
