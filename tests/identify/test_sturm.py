@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _sturm_data import relative_trajectory
 
 from kpservo.identify import sturm
 from kpservo.identify.metrics import axis_angle_error_deg, line_distance
 from kpservo.identify.synthetic import random_rotation, random_unit, rodrigues
-from tests.identify._sturm_data import relative_trajectory
 
 
 def _best(R, t, **kw):
