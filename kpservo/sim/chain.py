@@ -219,18 +219,7 @@ class ChainConfig:
         return intrinsics_from_fovy(self.width, self.height, self.fovy_deg)
 
     def depth_noise(self) -> _render.DepthNoise:
-        return _render.DepthNoise(
-            sigma_rel=self.depth_sigma_rel,
-            kind=self.depth_noise_kind,
-            corr_px=self.depth_corr_px,
-            hole_rate=self.depth_hole_rate,
-            disparity_sigma_px=self.depth_disparity_sigma_px,
-            baseline_m=self.depth_baseline_m,
-            focal_px=self.intrinsics().fy,
-            static_fraction=self.depth_static_fraction,
-            scale_bias=self.depth_scale_bias,
-            flying_px=self.depth_flying_px,
-        )
+        return _render.depth_noise_of(self, self.intrinsics().fy)
 
 
 # --------------------------------------------------------------------------------------------

@@ -98,16 +98,7 @@ class ChainWorld(_render.RenderedWorld):
 
     def set_joint_values(self, q: np.ndarray) -> None:
         """Teleport to q (n,) (rad / m) with zero velocity; q must lie in the joint ranges."""
-        q = np.asarray(q, float)
-        if q.shape != (self.num_inputs,):
-            raise ValueError(f"q must have shape ({self.num_inputs},), got {q.shape}")
-        lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
-        if np.any(q < lo - 1e-12) or np.any(q > hi + 1e-12):
-            raise ValueError(f"q={q} outside the joint ranges {self.joint_range.tolist()}")
-        self.data.qpos[:] = q
-        self.data.qvel[:] = 0.0
-        self.data.ctrl[:] = 0.0
-        mujoco.mj_forward(self.model, self.data)
+        self._teleport(q, self.joint_range, "one value a joint, rad or m")
 
     def joint_values(self) -> np.ndarray:
         """(n,) joint values now (rad for revolute, m for prismatic), a copy."""

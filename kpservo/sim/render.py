@@ -270,6 +270,28 @@ class DepthNoise:
 KINDS = ("iid", "correlated", "stereo")
 
 
+def depth_noise_of(config, focal_px: float) -> DepthNoise:
+    """The ``DepthNoise`` of a world config's ``depth_*`` fields (``depth_sigma_rel``,
+    ``depth_noise_kind``, …; ``depth_subpixel_bits`` where the config has it) for a camera of
+    focal length ``focal_px``."""
+    extra = {}
+    if hasattr(config, "depth_subpixel_bits"):
+        extra["subpixel_bits"] = config.depth_subpixel_bits
+    return DepthNoise(
+        sigma_rel=config.depth_sigma_rel,
+        kind=config.depth_noise_kind,
+        corr_px=config.depth_corr_px,
+        hole_rate=config.depth_hole_rate,
+        disparity_sigma_px=config.depth_disparity_sigma_px,
+        baseline_m=config.depth_baseline_m,
+        focal_px=focal_px,
+        static_fraction=config.depth_static_fraction,
+        scale_bias=config.depth_scale_bias,
+        flying_px=config.depth_flying_px,
+        **extra,
+    )
+
+
 def smooth_field(shape: tuple[int, int], length_px: float, rng: np.random.Generator) -> np.ndarray:
     """(H, W) float32 zero-mean, unit-std Gaussian-smoothed white field of length ``length_px``."""
     e = rng.standard_normal(shape, dtype=np.float32)
@@ -511,6 +533,20 @@ class RenderedWorld:
 
     _renderer: RGBDRenderer | None = None
     _lens: LensWarp | None = None  # built on the first frame of a world with a lens
+
+    def _teleport(self, q: np.ndarray, joint_range: np.ndarray, what: str) -> None:
+        """Set qpos := q (checked against ``joint_range`` (n, 2)) with zero velocity and
+        command, then forward kinematics. ``what`` names q's layout in the errors."""
+        q = np.asarray(q, float)
+        if q.shape != (len(joint_range),):
+            raise ValueError(f"q ({what}) must have shape ({len(joint_range)},), got {q.shape}")
+        lo, hi = joint_range[:, 0], joint_range[:, 1]
+        if np.any(q < lo - 1e-12) or np.any(q > hi + 1e-12):
+            raise ValueError(f"q={q} outside the joint ranges {joint_range.tolist()}")
+        self.data.qpos[:] = q
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
 
     def _load_model(self, model: mujoco.MjModel, body: str) -> None:
         """Take the compiled world: its data, the camera "cam", the body ``body``, the noise."""

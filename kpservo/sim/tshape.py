@@ -163,19 +163,7 @@ class TShapeConfig:
         return self.dt_s / self.substeps
 
     def depth_noise(self) -> _render.DepthNoise:
-        return _render.DepthNoise(
-            sigma_rel=self.depth_sigma_rel,
-            kind=self.depth_noise_kind,
-            corr_px=self.depth_corr_px,
-            hole_rate=self.depth_hole_rate,
-            disparity_sigma_px=self.depth_disparity_sigma_px,
-            baseline_m=self.depth_baseline_m,
-            focal_px=self.intrinsics().fx,
-            static_fraction=self.depth_static_fraction,
-            scale_bias=self.depth_scale_bias,
-            flying_px=self.depth_flying_px,
-            subpixel_bits=self.depth_subpixel_bits,
-        )
+        return _render.depth_noise_of(self, self.intrinsics().fx)
 
     def plane_angles_rad(self) -> tuple[float, float, float]:
         """(tilt, azimuth, yaw) in radians; those left as None are drawn from ``seed``."""
@@ -426,16 +414,7 @@ class TShapeWorld(_render.RenderedWorld):
 
     def set_joint_positions(self, q: np.ndarray) -> None:
         """Teleport to q = (q1 m, q2 m, q3 rad) with zero velocity; must lie in the ranges."""
-        q = np.asarray(q, float)
-        if q.shape != (3,):
-            raise ValueError(f"q must have shape (3,), got {q.shape}")
-        lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
-        if np.any(q < lo - 1e-12) or np.any(q > hi + 1e-12):
-            raise ValueError(f"q={q} outside the joint ranges {self.joint_range.tolist()}")
-        self.data.qpos[:] = q
-        self.data.qvel[:] = 0.0
-        self.data.ctrl[:] = 0.0
-        mujoco.mj_forward(self.model, self.data)
+        self._teleport(q, self.joint_range, "q1 m, q2 m, q3 rad")
 
     @property
     def qpos(self) -> np.ndarray:
