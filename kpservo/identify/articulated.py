@@ -1,0 +1,332 @@
+"""Identification for N links: the paper's configuration-space rule on every pair of rigid groups.
+
+Input: 3-D keypoint tracks P (T, K, 3) metres in the camera frame with visibility (T, K), and the
+commands U (T−1, m) that drove the sequence (u_k acts between frames k and k+1).
+
+Method:
+
+1. ``segment.segment_rigid_groups`` splits the keypoints into rigid groups (the static
+   background one of them) and gives each group's pose G_g(k) = (R, t) relative to frame 0
+   (RANSAC-KU per group per frame; p_k = R p_0 + t).
+2. Every pair (a, b) gives the relative motion Δ_k = G_a(k)⁻¹ G_b(k): b's frame-0 points mapped
+   into a's frame-0 coordinates, i.e. the camera frame at frame 0, so axes come out in the
+   camera frame directly. ``configspace.discover_config_space`` (the paper's rule, pivot
+   compensated, the commands' R² test) gives its dimensions (d_r, d_t).
+3. The kinematic tree is the spanning tree of least total DoF (Prim over cost d_r + d_t, ties
+   broken by the pair's residual off its active directions, in noise floors), rooted at the
+   static background (the camera when no group is static).
+4. Per tree edge (parent → child, recomputed in that direction): type "revolute" (d_r = 1,
+   d_t = 0), "prismatic" (d_r = 0, d_t = 1), "rigid" (0, 0), else ``"r{d_r}t{d_t}"`` as found.
+   Axis (unit, camera frame at frame 0): revolute, the principal axis-angle direction; prismatic,
+   the principal displacement direction; sign fixed so that the component of largest magnitude
+   is positive (``configspace._principal``). q is then the right-handed rotation of the child
+   about +axis (radians), or its displacement along +axis (metres), relative to the parent and
+   to frame 0 (q = 0 at frame 0). A revolute joint's point on the axis line is the pivot of the
+   pivot compensation (the child's material point that moves least, regularised toward the
+   child's keypoint centroid along the axis).
+5. q stacked over the joints (every active coordinate of each edge; one per revolute/prismatic
+   joint) and M of q̇ = M u by least squares over all joints (``inputmap.fit_input_map_report``;
+   the commands need not map one-to-one onto joints).
+
+Errors (ValueError): wrong shapes; fewer keypoints than a group needs; nothing moves (from the
+segmentation, or every pair of groups found rigid).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from kpservo.identify.configspace import (
+    DEFAULT_MIN_EXPLAINED,
+    DEFAULT_RATIO_THRESHOLD,
+    TRACKED_NOISE_FLOOR_R_RAD,
+    ConfigSpace,
+    discover_config_space,
+)
+from kpservo.identify.inputmap import InputMapFit, fit_input_map_report
+from kpservo.identify.segment import Segmentation, SegmentConfig, segment_rigid_groups
+
+# Translation floor of a pair's relative motion, 1 cm (the single-body default is 5 mm): the
+# relative pose of two groups of 30–40 keypoints at 1 % depth noise (arm_rrr, seed 0) left
+# 5.2 mm RMS of translation at a pivot 2 mm from the true axis line, which the 5 mm floor
+# counted as a DoF; the prismatic joints of the chain worlds slide ≥ 2 cm RMS.
+PAIR_NOISE_FLOOR_T_M = 1e-2
+
+
+@dataclasses.dataclass(frozen=True)
+class ArticulatedConfig:
+    """Settings of ``identify_articulated`` (plain values).
+
+    Attributes:
+        segment: settings of the rigid-group segmentation.
+        dt_s: command interval, seconds (M is in q units per second per command unit).
+        ratio_threshold: the paper's σ_d / σ_{d+1} rank rule.
+        noise_floor_t_m: RMS amplitude under which a translation direction is noise, metres.
+        noise_floor_r_rad: same for rotation; the tracked-keypoint floor by default (relative
+            poses of two noisy groups are noisier than one group's pose).
+        min_explained: R² of a direction's increments on the commands for it to count as motion.
+        min_common_frames: pairs co-visible (both poses ok) in fewer frames are not compared.
+    """
+
+    segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
+    dt_s: float = 1.0
+    ratio_threshold: float = DEFAULT_RATIO_THRESHOLD
+    noise_floor_t_m: float = PAIR_NOISE_FLOOR_T_M
+    noise_floor_r_rad: float = TRACKED_NOISE_FLOOR_R_RAD
+    min_explained: float = DEFAULT_MIN_EXPLAINED
+    min_common_frames: int = 10
+
+    def __post_init__(self) -> None:
+        if not self.dt_s > 0:
+            raise ValueError(f"ArticulatedConfig.dt_s={self.dt_s!r}: must be > 0")
+        if self.min_common_frames < 3:
+            raise ValueError(f"min_common_frames={self.min_common_frames!r}: must be >= 3")
+
+
+@dataclasses.dataclass(frozen=True)
+class Joint:
+    """One edge of the identified tree (parent → child nodes of ``ArticulatedModel``).
+
+    Attributes:
+        parent, child: node indices (0 = root).
+        joint_type: "revolute", "prismatic", "rigid" or "r{d_r}t{d_t}" (module docstring).
+        d_r, d_t: dimensions of the relative motion's configuration space.
+        axis_cam: (3,) unit, camera frame at frame 0 (sign: module docstring); zeros when the
+            type is neither revolute nor prismatic.
+        point_cam: (3,) metres, a point on a revolute axis line; None otherwise.
+        q: (T, d_t + d_r) the edge's active coordinates [q_t (m); q_r (rad)] per frame, 0 at
+            frame 0 (revolute/prismatic: one column, signed as ``axis_cam``); NaN where invalid.
+        valid: (T,) bool, frames where both poses are ok.
+        residual: RMS off the active directions, in noise floors (translation + rotation).
+        space: the edge's ``ConfigSpace``.
+    """
+
+    parent: int
+    child: int
+    joint_type: str
+    d_r: int
+    d_t: int
+    axis_cam: np.ndarray
+    point_cam: np.ndarray | None
+    q: np.ndarray
+    valid: np.ndarray
+    residual: float
+    space: ConfigSpace
+
+
+@dataclasses.dataclass(frozen=True)
+class ArticulatedModel:
+    """What ``identify_articulated`` found.
+
+    Attributes:
+        segmentation: the rigid groups (``segment.Segmentation``).
+        node_group: (G',) int, segmentation group of each tree node; −1 for the camera when no
+            group is static (then node 0 is the camera, with identity poses).
+        joints: tree edges in breadth-first order from the root (node 0).
+        pair_dof: (G', G') int, d_r + d_t of every pair's relative motion (−1: not compared).
+        pair_residual: (G', G') the tie-break residual (inf: not compared).
+        q: (T, n) stacked joint coordinates (``Joint.q`` columns in ``joints`` order).
+        q_joint: (n,) int, which joint each column of q belongs to.
+        q_valid: (T,) bool, frames in which every joint is valid.
+        M: (n, m) input map of q̇ = M u (q units per second per command unit).
+        input_fit: the fit's diagnostics (``inputmap.InputMapFit``).
+    """
+
+    segmentation: Segmentation
+    node_group: np.ndarray
+    joints: list[Joint]
+    pair_dof: np.ndarray
+    pair_residual: np.ndarray
+    q: np.ndarray
+    q_joint: np.ndarray
+    q_valid: np.ndarray
+    M: np.ndarray
+    input_fit: InputMapFit
+
+
+def relative_poses(Ra, ta, Rb, tb) -> tuple[np.ndarray, np.ndarray]:
+    """Δ_k = G_a(k)⁻¹ G_b(k): R (T, 3, 3), t (T, 3) of each -> (R_aᵀ R_b, R_aᵀ (t_b − t_a))."""
+    R = np.einsum("kji,kjl->kil", Ra, Rb)
+    t = np.einsum("kji,kj->ki", Ra, tb - ta)
+    return R, t
+
+
+def _check(P, visible, U, cfg: ArticulatedConfig):
+    P = np.asarray(P, float)
+    visible = np.asarray(visible)
+    U = np.asarray(U, float)
+    if P.ndim != 3 or P.shape[2] != 3:
+        raise ValueError(f"P must be (T, K, 3) metres, got shape {P.shape}")
+    T, K = P.shape[:2]
+    if visible.shape != (T, K) or visible.dtype != bool:
+        raise ValueError(
+            f"visible must be bool ({T}, {K}) like P, got {visible.dtype} {visible.shape}"
+        )
+    if U.ndim != 2 or U.shape[0] != T - 1:
+        raise ValueError(f"U must be (T−1, m) = ({T - 1}, m) for {T} frames, got {U.shape}")
+    if not np.all(np.isfinite(U)):
+        raise ValueError("U must be finite")
+    need = cfg.segment.min_group_size
+    if K < need:
+        raise ValueError(f"{K} keypoints: fewer than a rigid group needs ({need}; a pose needs 3)")
+    if T < cfg.min_common_frames:
+        raise ValueError(f"{T} frames: fewer than min_common_frames={cfg.min_common_frames}")
+    return P, visible, U
+
+
+def _pair_space(R, t, ok, U, c_ref, cfg: ArticulatedConfig) -> ConfigSpace:
+    """The pair's configuration space (module docstring, step 2), with the revolute refit.
+
+    The commands' R² test keeps pose noise out of the rotation rank, but with the commands the
+    pivot is the point whose motion a constant input map explains best, and for a pure rotation
+    that removes most of the signal: with ~3° per-frame rotation noise (1 % depth, 30–40
+    keypoints a link) the pivot landed 2–5 cm off the axis and its circle read as one
+    translational DoF. So when one rotational direction is found with translation beside it,
+    the rotations are projected onto that axis (R̂_k = exp(a aᵀ log R_k), the off-axis part
+    removed as a motion about the child's centroid, as ``discover_config_space`` does) and the
+    space found again from (R̂, t̂) with the displacement pivot (the point that moves least,
+    unbiased when nothing translates); the refit is kept when it needs fewer translations.
+    """
+    kw = dict(
+        ratio_threshold=cfg.ratio_threshold,
+        noise_floor_t=cfg.noise_floor_t_m,
+        noise_floor_r=cfg.noise_floor_r_rad,
+        ref_centroid=jnp.asarray(c_ref),
+        valid=jnp.asarray(ok),
+    )
+    space = discover_config_space(
+        jnp.asarray(R), jnp.asarray(t), inputs=jnp.asarray(U), min_explained=cfg.min_explained,
+        **kw,
+    )  # fmt: skip
+    if space.d_r != 1 or space.d_t == 0:
+        return space
+    a = np.asarray(space.axes_r[:, 0], float)
+    Rs = np.where(ok[:, None, None], R, np.eye(3))
+    theta = Rotation.from_matrix(Rs).as_rotvec() @ a
+    R_hat = Rotation.from_rotvec(theta[:, None] * a).as_matrix()
+    t_hat = t + np.einsum("kij,j->ki", Rs - R_hat, c_ref)
+    refit = discover_config_space(
+        jnp.asarray(R_hat), jnp.asarray(t_hat), pivot_criterion="displacement", **kw
+    )
+    return refit if refit.d_r == 1 and refit.d_t < space.d_t else space
+
+
+def _residual(space: ConfigSpace, cfg: ArticulatedConfig) -> float:
+    """RMS off the active directions, each in its noise floor (the tie-break of step 3)."""
+    rt = np.asarray(space.rms_t)[~np.asarray(space.mask_t)]
+    rr = np.asarray(space.rms_r)[~np.asarray(space.mask_r)]
+    return float(
+        np.sqrt(np.sum(rt**2)) / cfg.noise_floor_t_m
+        + np.sqrt(np.sum(rr**2)) / cfg.noise_floor_r_rad
+    )
+
+
+def _prim(dof: np.ndarray, res: np.ndarray, root: int) -> list[tuple[int, int]]:
+    """Minimum spanning tree by Prim with lexicographic (DoF, residual) costs -> edges
+    (parent, child) in the order added (breadth-first-like from ``root``)."""
+    G = dof.shape[0]
+    inside = {root}
+    edges = []
+    while len(inside) < G:
+        best = None
+        for a in inside:
+            for b in range(G):
+                if b in inside or dof[a, b] < 0:
+                    continue
+                key = (dof[a, b], res[a, b])
+                if best is None or key < best[0]:
+                    best = (key, a, b)
+        if best is None:
+            missing = sorted(set(range(G)) - inside)
+            raise ValueError(f"groups {missing} are co-visible with no tree group in enough frames")
+        inside.add(best[2])
+        edges.append((best[1], best[2]))
+    return edges
+
+
+def _joint_type(d_r: int, d_t: int) -> str:
+    return {(1, 0): "revolute", (0, 1): "prismatic", (0, 0): "rigid"}.get(
+        (d_r, d_t), f"r{d_r}t{d_t}"
+    )
+
+
+def _make_joint(parent, child, R, t, ok, U, c_ref, cfg) -> Joint:
+    Rr, tr = relative_poses(R[parent], t[parent], R[child], t[child])
+    space = _pair_space(Rr, tr, ok, U, c_ref, cfg)
+    d_r, d_t = space.d_r, space.d_t
+    kind = _joint_type(d_r, d_t)
+    q6 = np.asarray(space.to_configs(jnp.asarray(Rr), jnp.asarray(tr)), float)
+    q = np.asarray(space.trim(jnp.asarray(q6)), float)
+    q = np.where(ok[:, None], q, np.nan)
+    axis, point = np.zeros(3), None
+    if kind == "revolute":
+        axis = np.asarray(space.axes_r[:, 0], float)
+        point = np.asarray(space.pivot, float)
+    elif kind == "prismatic":
+        axis = np.asarray(space.axes_t[:, 0], float)
+    return Joint(parent, child, kind, d_r, d_t, axis, point, q, ok, _residual(space, cfg), space)
+
+
+def identify_articulated(
+    P: np.ndarray,
+    visible: np.ndarray,
+    U: np.ndarray,
+    config: ArticulatedConfig | None = None,
+) -> ArticulatedModel:
+    """Kinematic tree, joints, q and M of an articulated scene from keypoint tracks.
+
+    P: (T, K, 3) float metres, camera frame (invisible entries may hold anything);
+    visible: (T, K) bool; U: (T−1, m) commands, u_k between frames k and k+1.
+    -> ArticulatedModel (module docstring: method, sign convention). Raises ValueError for
+    wrong shapes, fewer keypoints than a group needs, and a scene in which nothing moves.
+    """
+    cfg = config or ArticulatedConfig()
+    P, visible, U = _check(P, visible, U, cfg)
+    T = P.shape[0]
+    seg = segment_rigid_groups(P, visible, cfg.segment)
+    R, t, ok = seg.R, seg.t, seg.pose_ok
+    centroids = np.array(
+        [np.nanmean(seg.points0[seg.labels == g], axis=0) for g in range(seg.num_groups)]
+    )
+    node_group = np.arange(seg.num_groups)
+    if not np.any(~seg.moving):  # no static group: the camera is the root
+        R = np.concatenate([np.tile(np.eye(3), (1, T, 1, 1)), R])
+        t = np.concatenate([np.zeros((1, T, 3)), t])
+        ok = np.concatenate([np.ones((1, T), bool), ok])
+        centroids = np.concatenate([np.zeros((1, 3)), centroids])
+        node_group = np.concatenate([[-1], node_group])
+    G = len(node_group)
+    dof = np.full((G, G), -1)
+    res = np.full((G, G), np.inf)
+    for a in range(G):
+        for b in range(a + 1, G):
+            m = ok[a] & ok[b]
+            if m.sum() < cfg.min_common_frames:
+                continue
+            Rr, tr = relative_poses(R[a], t[a], R[b], t[b])
+            space = _pair_space(Rr, tr, m, U, centroids[b], cfg)
+            dof[a, b] = dof[b, a] = space.d
+            res[a, b] = res[b, a] = _residual(space, cfg)
+    edges = _prim(dof, res, root=0)
+    joints = [_make_joint(p, c, R, t, ok[p] & ok[c], U, centroids[c], cfg) for p, c in edges]
+    if all(j.joint_type == "rigid" for j in joints):
+        raise ValueError(
+            "nothing moves: every pair of rigid groups has a 0-dimensional relative "
+            "configuration space (no joint to identify)"
+        )
+    cols = [j.q for j in joints]
+    q = np.concatenate(cols, axis=1)
+    q_joint = np.concatenate([np.full(c.shape[1], i) for i, c in enumerate(cols)])
+    q_valid = np.all(np.isfinite(q), axis=1)
+    step_ok = q_valid[1:] & q_valid[:-1]
+    fit = fit_input_map_report(
+        jnp.asarray(np.where(q_valid[:, None], q, 0.0)), jnp.asarray(U), cfg.dt_s,
+        valid=jnp.asarray(step_ok),
+    )  # fmt: skip
+    return ArticulatedModel(
+        seg, node_group, joints, dof, res, q, q_joint, q_valid, np.asarray(fit.M, float), fit
+    )
