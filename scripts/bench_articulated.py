@@ -2,6 +2,7 @@
 
     python scripts/bench_articulated.py [--seeds 20] [--sets arm_rrr arm_rpr random]
         [--out results/bench_articulated.json]
+    python scripts/bench_articulated.py --merge results/bench_articulated_*.json
 
 Sets: ``arm_rrr`` and ``arm_rpr`` (seed varies the excitation, the points and the noise) and
 ``random`` (``random_chain(seed)``, seed also varies the chain). Tracks from
@@ -137,7 +138,16 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--sets", nargs="+", default=["arm_rrr", "arm_rpr", "random"])
     ap.add_argument("--out", type=Path, default=Path("results/bench_articulated.json"))
+    ap.add_argument("--merge", nargs="+", type=Path, help="combine earlier outputs into --out")
     args = ap.parse_args()
+    if args.merge:
+        out = {"sets": {}}
+        for f in args.merge:
+            part = json.loads(f.read_text())
+            out = {**part, "sets": {**out["sets"], **part["sets"]}}
+        args.out.write_text(json.dumps(out, indent=1))
+        _table(out)
+        return
     make = {"arm_rrr": lambda s: arm_rrr(), "arm_rpr": lambda s: arm_rpr(), "random": random_chain}
     out = {"depth_sigma_rel": DEPTH_SIGMA_REL, "pixel_sigma": 0.5, "frames": 120, "sets": {}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -151,6 +161,10 @@ def main() -> None:
             print(f"{name} seed {seed}: exact {c['exact']} sturm {c.get('sturm_exact')} "
                   f"ARI {c.get('ari', float('nan')):.2f} types {c.get('found_types')} "
                   f"{c.get('error', '')}", flush=True)  # fmt: skip
+    _table(out)
+
+
+def _table(out: dict) -> None:
     print(f"{'set':10s} {'exact':>6s} {'sturm':>6s} {'axis°':>6s} {'line mm':>8s} {'ARI':>5s}")
     for name, s in out["sets"].items():
         s = s["summary"]
