@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -35,24 +37,42 @@ WINDOWS = (
 
 class CachedMatcher:
     """A matcher whose features (per image) and matches (per pair of feature sets) are
-    computed once. Images are told apart by identity (the frames stay loaded)."""
+    computed once. Images are told apart by a hash of their pixels; with ``path`` set the
+    cache is also kept on disk (pickled), so a later run skips the matcher altogether."""
 
-    def __init__(self, inner):
+    def __init__(self, inner, path: Path | None = None):
         self.inner = inner
-        self._features: dict[int, tuple[np.ndarray, object]] = {}
-        self._matches: dict[tuple[int, int], object] = {}
+        self.path = path
+        self._features: dict[str, object] = {}
+        self._matches: dict[tuple[str, str], object] = {}
+        self._names: dict[int, str] = {}  # id(features) -> the image's hash
+        self._dirty = False
+        if path is not None and path.is_file():
+            with path.open("rb") as f:
+                self._features, self._matches = pickle.load(f)
+            self._names = {id(v): k for k, v in self._features.items()}
 
     def detect(self, image: np.ndarray):
-        key = id(image)
+        key = hashlib.sha1(np.ascontiguousarray(image).tobytes()).hexdigest()
         if key not in self._features:
-            self._features[key] = (image, self.inner.detect(image))
-        return self._features[key][1]
+            self._features[key] = self.inner.detect(image)
+            self._names[id(self._features[key])] = key
+            self._dirty = True
+        return self._features[key]
 
     def match_features(self, f0, f1):
-        key = (id(f0), id(f1))
+        key = (self._names[id(f0)], self._names[id(f1)])
         if key not in self._matches:
             self._matches[key] = self.inner.match_features(f0, f1)
+            self._dirty = True
         return self._matches[key]
+
+    def save(self) -> None:
+        if self.path is not None and self._dirty:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with self.path.open("wb") as f:
+                pickle.dump((self._features, self._matches), f)
+            self._dirty = False
 
 
 def variants() -> dict[str, dict]:
@@ -83,6 +103,39 @@ def variants() -> dict[str, dict]:
         "depth median 5x5": {"depth.method": "median"},
         "cauchy 1 px": {"reprojection.cauchy_px": 1.0},
         "inlier 2 px": {"reprojection.inlier_px": 2.0},
+        "(e) adapt 1x abs": {"reprojection.prior_adapt": 1.0},
+        "(e) adapt 2x abs": {"reprojection.prior_adapt": 2.0},
+        "(e) adapt 1x mad": {
+            "reprojection.prior_adapt": 1.0,
+            "reprojection.prior_adapt_center": "mad",
+        },
+        "(e) adapt 1x abs, probe 3 %": {
+            "reprojection.prior_adapt": 1.0,
+            "reprojection.prior_probe_rel": 0.03,
+        },
+        "(e) adapt 2x abs, probe 3 %": {
+            "reprojection.prior_adapt": 2.0,
+            "reprojection.prior_probe_rel": 0.03,
+        },
+        "(f) depth scale": {"reprojection.depth_model": "scale"},
+        "(f) depth scale, probe 3 %": {
+            "reprojection.depth_model": "scale",
+            "reprojection.prior_probe_rel": 0.03,
+        },
+        "(f) depth scale + adapt 1x": {
+            "reprojection.depth_model": "scale",
+            "reprojection.prior_adapt": 1.0,
+        },
+        "(g) depth affine": {"reprojection.depth_model": "affine"},
+        "(g) depth affine, probe 3 %": {
+            "reprojection.depth_model": "affine",
+            "reprojection.prior_probe_rel": 0.03,
+        },
+        "(g) depth affine + adapt 1x, probe 3 %": {
+            "reprojection.depth_model": "affine",
+            "reprojection.prior_adapt": 1.0,
+            "reprojection.prior_probe_rel": 0.03,
+        },
         "(d) mode direct": {"mode": "direct"},
         "(d) mode chain": {"mode": "chain"},
     }
@@ -107,7 +160,7 @@ def medians(err: np.ndarray) -> dict:
     }
 
 
-def study_window(folder_path: Path, names: list[str]) -> dict:
+def study_window(folder_path: Path, names: list[str], cache: Path | None = None) -> dict:
     """All variants on one window -> {variant: {ours, baseline, ratio}}."""
     base_cfg = rp.RelativePoseConf(data_dir=str(folder_path))
     folder, frames, refs = rp.load_window(base_cfg)
@@ -133,15 +186,21 @@ def study_window(folder_path: Path, names: list[str]) -> dict:
         t0 = time.perf_counter()
         est, _ = rp.make_estimator(cfg, folder, frames)
         key = repr(cfg.matcher)
-        ours_matchers.setdefault(key, CachedMatcher(est.matcher))
+        if key not in ours_matchers:
+            path = None if cache is None else cache / f"{folder_path.name}-{len(ours_matchers)}.pkl"
+            ours_matchers[key] = CachedMatcher(est.matcher, path)
         est.matcher = ours_matchers[key]
         res = est.run(frames)
         ours = medians(rp.evaluate(res, refs))
         if cfg.lens not in baselines:
             base = rp.baseline_estimator(folder, cfg.lens)
-            baseline_matcher = baseline_matcher or CachedMatcher(base.matcher)
+            baseline_matcher = baseline_matcher or CachedMatcher(
+                base.matcher, None if cache is None else cache / f"{folder_path.name}-base.pkl"
+            )
             base.matcher = baseline_matcher
             baselines[cfg.lens] = medians(rp.evaluate(base.run(frames), refs))
+        for m in [*ours_matchers.values(), baseline_matcher]:
+            m.save()
         b = baselines[cfg.lens]
         ratio = {k: ours[k] / max(b[k], 1e-12) for k in ours}
         out[name] = {
@@ -165,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("windows", nargs="*", default=list(WINDOWS))
     ap.add_argument("--out", type=Path, default=None, help="JSON of every figure")
+    ap.add_argument("--cache", type=Path, default=None, help="keep features/matches here")
     ap.add_argument("--variants", nargs="*", default=None, help="names (default: all)")
     args = ap.parse_args(argv)
     names = args.variants or list(variants())
@@ -177,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f"folder(s) not found: {', '.join(missing)}", file=sys.stderr)
         return 2
-    results = {p.name: study_window(p, names) for p in paths}
+    results = {p.name: study_window(p, names, args.cache) for p in paths}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))

@@ -76,6 +76,18 @@ class ReprojectionConf:
     # prior_sigma_rel · (1 + |Δuv| / prior_shift_px) (a depth error that varies over the image
     # cancels only for points that stay put); 0 = one σ for every match
     prior_shift_px: float = 0.0
+    # > 0: the depth prior's weight is measured on each frame: after the first fit, σ/z of the
+    # last fit is max(prior_sigma_rel, prior_adapt · 1.4826 · median of the relative depth
+    # residuals at the inliers) (geometry.depth_prior), so a frame whose depth disagrees with
+    # its pixels gets a weaker prior and a consistent one keeps the strong one; 0 = off
+    prior_adapt: float = 0.0
+    prior_adapt_center: str = "abs"  # abs (about zero: a bias counts) | mad (about the median)
+    # > 0: the residuals above at a pose refitted with this σ/z (the pixels' pose); 0 = at the
+    # first fit's pose
+    prior_probe_rel: float = 0.0
+    # per-frame depth correction fitted to the same residuals before the last fit:
+    # none | scale (z(1+s)) | affine (z(1 + s + a x_n + b y_n): a small depth-to-colour turn)
+    depth_model: str = "none"
     cauchy_px: float = 2.0  # scale of the Cauchy kernel on the pixel residual, pixels
     inlier_px: float = 3.0  # reprojection residual below which a match is an inlier, pixels
     iterations: int = 8  # Levenberg–Marquardt steps of each fit

@@ -71,7 +71,11 @@ def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacCon
     return _as_matrix(res.pose), np.asarray(res.inliers)[:n], bool(res.ok)
 
 
-@jax.jit(static_argnames=("num_hypotheses", "lo_iterations", "min_inliers", "iterations"))
+_STATIC = ("num_hypotheses", "lo_iterations", "min_inliers", "iterations", "prior_adapt")
+_STATIC += ("prior_adapt_center", "prior_probe_rel", "depth_model")
+
+
+@jax.jit(static_argnames=_STATIC)
 def _reprojection(
     key, P, uv, z, valid, intr, prev_R, prev_t, prev_ok, noise, threshold, inlier_px, **static
 ):
@@ -125,7 +129,9 @@ def fit_pose_reprojection(
         noise,
         jnp.float32(rc.threshold_m), jnp.float32(pc.inlier_px),
         num_hypotheses=rc.num_hypotheses, lo_iterations=rc.lo_iterations,
-        min_inliers=rc.min_inliers, iterations=pc.iterations,
+        min_inliers=rc.min_inliers, iterations=pc.iterations, prior_adapt=pc.prior_adapt,
+        prior_adapt_center=pc.prior_adapt_center, prior_probe_rel=pc.prior_probe_rel,
+        depth_model=pc.depth_model,
     )  # fmt: skip
     return _as_matrix(res.pose), np.asarray(res.inliers)[:n], bool(res.ok)
 
