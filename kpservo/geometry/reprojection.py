@@ -327,9 +327,9 @@ def estimate_pose_reprojection(
     require_depth: bool = True,
     scoring: str = "auto",
     unroll: bool = False,
-    prior_adapt: float = 0.0,
+    prior_adapt: float | jnp.ndarray | None = None,
     prior_adapt_center: str = "abs",
-    prior_probe_rel: float = 0.0,
+    prior_probe_rel: float | jnp.ndarray = 0.0,
     depth_model: str = "none",
 ) -> ReprojectionEstimate:
     """Pose of the current frame from reference 3D points and current keypoints.
@@ -359,11 +359,12 @@ def estimate_pose_reprojection(
         inlier_px: reprojection residual below which a correspondence is an inlier, pixels.
         scoring: RANSAC-KU's hypothesis scoring (``ransac.score_hypotheses``), static.
         unroll: static; the fixed-count loops (RANSAC's refits, the LM steps) written out.
-        prior_adapt: static; > 0: the last fit's prior σ/z is max(the rule's σ, prior_adapt ×
-            ``depth_prior.robust_scale`` of the relative depth residuals at the inliers): a
-            frame whose depth disagrees with its pixels gets a weaker prior (0 = off).
+        prior_adapt: None (static: off) or a value; > 0: the last fit's prior σ/z is
+            max(the rule's σ, prior_adapt × ``depth_prior.robust_scale`` of the relative
+            depth residuals at the inliers): a frame whose depth disagrees with its pixels
+            gets a weaker prior.
         prior_adapt_center: static, ``robust_scale``'s centre (``"abs"`` or ``"mad"``).
-        prior_probe_rel: static; > 0: those residuals are taken at a pose refitted with this
+        prior_probe_rel: > 0: those residuals are taken at a pose refitted with this
             σ/z (the pixels' pose, nearly), not at the first fit's (which follows the depth).
         depth_model: static; ``"scale"`` / ``"affine"``: the last fit's depth corrected by
             ``depth_prior.depth_nuisance`` fitted to the same residuals; ``"none"``.
@@ -445,25 +446,27 @@ def estimate_pose_reprojection(
     r, front = residual_px(r1.pose)
     inl = valid & front & (r < inlier_px)
     zc2 = zc
-    if prior_adapt > 0 or depth_model != "none":
-        probe = r1
-        if prior_probe_rel > 0:
-            weak = ReprojectionNoise(
-                noise.sigma_px, jnp.asarray(prior_probe_rel, dtype), noise.huber_px
-            )
-            probe = refine_pose_reprojection(
-                Pc, uvc, zc, inl, intr, Pose(r1.pose.R[None], r1.pose.t[None]),
-                **dict(fit, noise=weak),
-            )  # fmt: skip
-        e, e_ok = depth_prior.relative_depth_residuals(Pc, zc, inl & has_z, probe.pose)
+    if prior_adapt is not None or depth_model != "none":
+        probe_rel = jnp.asarray(prior_probe_rel, dtype)
+        weak = ReprojectionNoise(noise.sigma_px, jnp.maximum(probe_rel, 1e-6), noise.huber_px)
+        rp = refine_pose_reprojection(
+            Pc, uvc, zc, inl, intr, Pose(r1.pose.R[None], r1.pose.t[None]),
+            **dict(fit, noise=weak),
+        )  # fmt: skip
+        use_probe = (probe_rel > 0) & rp.ok
+        probe = Pose(
+            jnp.where(use_probe, rp.pose.R, r1.pose.R), jnp.where(use_probe, rp.pose.t, r1.pose.t)
+        )
+        e, e_ok = depth_prior.relative_depth_residuals(Pc, zc, inl & has_z, probe)
         if depth_model != "none":
             xy_n = jnp.stack([(uvc[:, 0] - cx) / fx, (uvc[:, 1] - cy) / fy], axis=1)
             f = depth_prior.depth_nuisance(e, e_ok, xy_n, depth_model)
             zc2 = jnp.where(has_z, zc * (1.0 + f), zc)
             e = jnp.where(e_ok, e - f, 0.0)
-        if prior_adapt > 0:
+        if prior_adapt is not None:
             scale = depth_prior.robust_scale(e, e_ok, prior_adapt_center)
-            sig = jnp.maximum(noise.depth_sigma_rel, prior_adapt * scale).astype(dtype)
+            k = jnp.asarray(prior_adapt, dtype)
+            sig = jnp.maximum(noise.depth_sigma_rel, k * scale).astype(dtype)
             noise = ReprojectionNoise(noise.sigma_px, sig, noise.huber_px)
             fit = dict(fit, noise=noise)
     r2 = refine_pose_reprojection(

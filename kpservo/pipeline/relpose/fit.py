@@ -71,17 +71,22 @@ def fit_pose(key, P: np.ndarray, Q: np.ndarray, valid: np.ndarray, rc: RansacCon
     return _as_matrix(res.pose), np.asarray(res.inliers)[:n], bool(res.ok)
 
 
-_STATIC = ("num_hypotheses", "lo_iterations", "min_inliers", "iterations", "prior_adapt")
-_STATIC += ("prior_adapt_center", "prior_probe_rel", "depth_model")
+_STATIC = ("num_hypotheses", "lo_iterations", "min_inliers", "iterations")
+_STATIC += ("prior_adapt_center", "depth_model")
 
 
 @jax.jit(static_argnames=_STATIC)
 def _reprojection(
-    key, P, uv, z, valid, intr, prev_R, prev_t, prev_ok, noise, threshold, inlier_px, **static
-):
+    key, P, uv, z, valid, intr, prev_R, prev_t, prev_ok, noise, threshold, inlier_px, adapt,
+    **static,
+):  # fmt: skip
+    # adapt: None (the plain fit) or (prior_adapt, prior_probe_rel), traced: one program for
+    # every value
+    a, probe = (None, 0.0) if adapt is None else adapt
     return estimate_pose_reprojection(
         key, P, uv, z, valid, intr, Pose(prev_R, prev_t), prev_ok, noise=noise,
-        threshold=threshold, inlier_px=inlier_px, **static,
+        threshold=threshold, inlier_px=inlier_px, prior_adapt=a, prior_probe_rel=probe,
+        **static,
     )  # fmt: skip
 
 
@@ -121,17 +126,19 @@ def fit_pose_reprojection(
     noise = ReprojectionNoise(
         jnp.float32(pc.sigma_px), jnp.asarray(prior), jnp.float32(pc.cauchy_px)
     )
+    adapt = None
+    if pc.prior_adapt > 0 or pc.depth_model != "none":
+        adapt = (jnp.float32(pc.prior_adapt), jnp.float32(pc.prior_probe_rel))
     res = _reprojection(
         key, jnp.asarray(Pp), jnp.asarray(uvp), jnp.asarray(zp), jnp.asarray(vp),
         jnp.asarray([intr.fx, intr.fy, intr.cx, intr.cy], jnp.float32),
         jnp.asarray(T0[:3, :3], jnp.float32), jnp.asarray(T0[:3, 3], jnp.float32),
         jnp.asarray(prev is not None),
         noise,
-        jnp.float32(rc.threshold_m), jnp.float32(pc.inlier_px),
+        jnp.float32(rc.threshold_m), jnp.float32(pc.inlier_px), adapt,
         num_hypotheses=rc.num_hypotheses, lo_iterations=rc.lo_iterations,
-        min_inliers=rc.min_inliers, iterations=pc.iterations, prior_adapt=pc.prior_adapt,
-        prior_adapt_center=pc.prior_adapt_center, prior_probe_rel=pc.prior_probe_rel,
-        depth_model=pc.depth_model,
+        min_inliers=rc.min_inliers, iterations=pc.iterations,
+        prior_adapt_center=pc.prior_adapt_center, depth_model=pc.depth_model,
     )  # fmt: skip
     return _as_matrix(res.pose), np.asarray(res.inliers)[:n], bool(res.ok)
 
