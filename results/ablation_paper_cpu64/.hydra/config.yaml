@@ -65,7 +65,7 @@ gain_sets:
   - 0.4
   - 0.3
 profile_dir: null
-jax_cache_dir: ~/.cache/kpservo/jax
+jax_cache_dir: /tmp/cpu_cache
 aggregate: true
 write_worlds: true
 distributed:

@@ -130,10 +130,11 @@ hydra:
     - worlds=64
     - max_batch=1024
     - engine.servo_steps=120
+    - jax_cache_dir=/tmp/cpu_cache
   job:
     name: ablate
     chdir: false
-    override_dirname: ablation=paper,engine.servo_steps=120,max_batch=1024,worlds=64
+    override_dirname: ablation=paper,engine.servo_steps=120,jax_cache_dir=/tmp/cpu_cache,max_batch=1024,worlds=64
     id: ???
     num: ???
     config_name: ablate

@@ -2,3 +2,4 @@
 - worlds=64
 - max_batch=1024
 - engine.servo_steps=120
+- jax_cache_dir=/tmp/cpu_cache
