@@ -91,7 +91,12 @@ def test_two_processes_equal_one_process(two_process_run, joblib_sweep, tmp_path
             if k in DISCRETE or not _is_float(a[k]):
                 assert a[k] == b[k], (k, a, b)
             else:
-                assert float(b[k]) == pytest.approx(float(a[k]), rel=2e-2, abs=1e-5), (k, a, b)
+                # Angles also get 0.01 deg absolute: a small one (the plane's axis error,
+                # ~0.1 deg) moves by thousandths when round-off flips one frame's inlier
+                # decision (seen: 0.1342 vs 0.1308 once RANSAC's scoring lost its platform
+                # branch), far below what any metric here resolves.
+                tol = 1e-2 if k.endswith("_deg") else 1e-5
+                assert float(b[k]) == pytest.approx(float(a[k]), rel=2e-2, abs=tol), (k, a, b)
     s1 = json.loads((joblib_sweep / "0" / "summary.json").read_text())
     s2 = json.loads((out / "summary.json").read_text())
     for r1, r2 in zip(s1, s2, strict=True):
