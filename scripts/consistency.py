@@ -179,10 +179,9 @@ def compare(k1: int, n1: int, k2: int, n2: int) -> dict:
     """Two binomial rates: Wilson 95 % intervals, their overlap, Fisher's exact p."""
     from scipy.stats import fisher_exact
 
-    from kpservo.batch.ablation import wilson_interval
+    from kpservo.batch.ablation import wilson_overlap
 
-    lo1, hi1 = wilson_interval(k1, n1)
-    lo2, hi2 = wilson_interval(k2, n2)
+    (lo1, hi1), (lo2, hi2), overlap = wilson_overlap(k1, n1, k2, n2)
     p = float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]])[1]) if n1 and n2 else float("nan")
     return {
         "pixel": {"k": k1, "n": n1, "rate": k1 / n1 if n1 else float("nan"), "ci95": [lo1, hi1]},
@@ -192,9 +191,9 @@ def compare(k1: int, n1: int, k2: int, n2: int) -> dict:
             "rate": k2 / n2 if n2 else float("nan"),
             "ci95": [lo2, hi2],
         },  # fmt: skip
-        "intervals_overlap": bool(lo1 <= hi2 and lo2 <= hi1),
+        "intervals_overlap": overlap,
         "fisher_p": p,
-        "agree": bool(lo1 <= hi2 and lo2 <= hi1 and p > 0.05),
+        "agree": bool(overlap and p > 0.05),
     }
 
 

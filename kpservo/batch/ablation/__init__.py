@@ -48,6 +48,7 @@ from kpservo.batch.ablation.job import (
     success_mask,
     summarize,
     wilson_interval,
+    wilson_overlap,
     write_world_csv,
 )
 from kpservo.batch.ablation.report import (
@@ -86,5 +87,6 @@ __all__ = [
     "summarize",
     "varying_axes",
     "wilson_interval",
+    "wilson_overlap",
     "write_world_csv",
 ]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from kpservo.batch.ablation.job import wilson_interval
+from kpservo.batch.ablation.job import wilson_overlap
 
 CELL_KEYS = ("profile", "pixel_sigma_px", "gains")
 
@@ -39,14 +39,10 @@ def compare_cells(a: list[dict], b: list[dict], keys=CELL_KEYS) -> list[dict]:
     out = []
     for cell in sorted(ia):
         row = {k: v for k, v in zip(keys, cell, strict=True)}
-        ivs = []
-        for tag, r in (("a", ia[cell]), ("b", ib[cell])):
-            k, n = int(r["successes"]), int(r["worlds"])
-            lo, hi = wilson_interval(k, n)
-            row.update({f"{tag}_successes": k, f"{tag}_worlds": n, f"{tag}_ci95": [lo, hi]})
-            ivs.append((lo, hi))
-        (lo1, hi1), (lo2, hi2) = ivs
-        row["overlap"] = bool(lo1 <= hi2 and lo2 <= hi1)
+        (ka, na), (kb, nb) = ((int(r["successes"]), int(r["worlds"])) for r in (ia[cell], ib[cell]))
+        iv_a, iv_b, row["overlap"] = wilson_overlap(ka, na, kb, nb)
+        row.update(a_successes=ka, a_worlds=na, a_ci95=list(iv_a))
+        row.update(b_successes=kb, b_worlds=nb, b_ci95=list(iv_b))
         out.append(row)
     return out
 

@@ -34,6 +34,15 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def wilson_overlap(
+    k1: int, n1: int, k2: int, n2: int
+) -> tuple[tuple[float, float], tuple[float, float], bool]:
+    """Two binomial rates k1/n1 and k2/n2 -> (their Wilson 95 % intervals, whether they
+    overlap)."""
+    (lo1, hi1), (lo2, hi2) = wilson_interval(k1, n1), wilson_interval(k2, n2)
+    return (lo1, hi1), (lo2, hi2), bool(lo1 <= hi2 and lo2 <= hi1)
+
+
 def success_mask(metrics: dict[str, np.ndarray]) -> np.ndarray:
     """(B,) bool: dimensions found right and true final error within tolerance."""
     return np.asarray(metrics["dims_correct"], bool) & np.asarray(metrics["converged"], bool)
