@@ -10,6 +10,9 @@ A case is ``KIND:ARG:...``:
 - ``identify:ESTIMATOR:B[:FIELD=VALUE...]``: the identification rollouts of B worlds
   (``Engine.identify``: 120 exploration steps, the reference passes, the configuration space
   and the input map), timed and traced like ``advance``;
+- ``run:ESTIMATOR:B[:FIELD=VALUE...]``: ``Engine.run`` (identification then servo, two
+  programs compiled side by side: what the ablation calls per chunk), timed and traced like
+  ``advance``;
 - ``piece:NAME:ESTIMATOR:B[:FIELD=VALUE...]``: lower and compile ONE program (no run) from
   abstract inputs, to find which part of an entry point compiles slowly: NAME is an entry point
   (``identify``, ``identify_oracle``, ``servo_init``, ``advance1``) or a part of ``servo_init``
@@ -99,7 +102,7 @@ def run_case(case: str, repeats: int) -> dict:
 
         args = (problem,)
         out["steps"] = steps
-    elif kind == "identify":
+    elif kind in ("identify", "run"):
         from kpservo.batch import EngineConfig, make_engine, make_params
 
         estimator, b = rest[0], int(rest[1])
@@ -107,7 +110,8 @@ def run_case(case: str, repeats: int) -> dict:
             EngineConfig(estimator=estimator, **_config_fields(rest[2:], EngineConfig)), 1
         )
         keys, params = jax.random.split(jax.random.key(1), b), make_params()
-        fn, args = (lambda k: eng.identify(k, params)), (keys,)
+        entry = getattr(eng, kind)  # Engine.identify or Engine.run
+        fn, args = (lambda k: entry(k, params)), (keys,)
     elif kind == "piece":
         return out | compile_piece(rest[0], rest[1], int(rest[2]), rest[3:])
     else:

@@ -78,6 +78,7 @@ class Engine:
         self.mesh = Mesh(np.array(self.devices), (WORLD_AXIS,))
         self.sharding = NamedSharding(self.mesh, P(WORLD_AXIS))
         self._jit: dict = {}  # entry point -> its jitted (and sharded) program
+        self._compiled: dict = {}  # input signature -> run's compiled (identify, servo)
 
     # ---- setup helpers ---------------------------------------------------------------------
 
@@ -148,18 +149,51 @@ class Engine:
     def servo(self, keys, ident: IdentResult, params: SweepParams | None = None) -> ServoMetrics:
         """Servo rollouts (``servo_steps`` steps) of identified worlds -> ServoMetrics (B,)."""
         keys, params = self._prepare(keys, params)
+        return self._servo_jit()(keys, ident, params)
+
+    def _servo_jit(self):
         steps = self.config.servo_steps
-        one = lambda k, i, p: self.kernels.servo(k, i, p, steps)
-        return self._batched("servo", one, 3)(keys, ident, params)
+        return self._batched("servo", lambda k, i, p: self.kernels.servo(k, i, p, steps), 3)
 
     def run(self, keys, params: SweepParams | None = None) -> dict[str, np.ndarray]:
-        """Identification then servo for B worlds, one compiled program -> {metric: (B,)}.
+        """Identification then servo for B worlds -> {metric: (B,)}.
 
-        Each world's key is split in two (identification, servo). Units: metres, degrees.
+        Each world's key is split in two (identification, servo), as ``WorldKernels.run``
+        does. Two programs (``identify`` and ``servo``), compiled side by side on their first
+        call for a given batch shape (``compile_run``): XLA compiles one program on mostly one
+        thread, and the two take comparable times. Units: metres, degrees.
         """
         keys, params = self._prepare(keys, params)
-        ident, servo = self._batched("run", self.kernels.run, 2)(keys, params)
-        return metrics_dict(ident, servo)
+        k_ident, k_servo = self._split_keys(keys)
+        ident_fn, servo_fn = self._run_programs(k_ident, k_servo, params)
+        ident = ident_fn(k_ident, params)
+        return metrics_dict(ident, servo_fn(k_servo, ident, params))
+
+    def _split_keys(self, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self._batched("split", self.kernels.run_keys, 1)(keys)
+
+    def _run_programs(self, k_ident, k_servo, params):
+        """The compiled identify and servo programs for these shapes (built once per shape)."""
+        sig = (
+            jax.tree_util.tree_structure((k_ident, params)),
+            tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves((k_ident, params))),
+        )
+        if sig not in self._compiled:
+            self._compiled[sig] = self.compile_run(k_ident, k_servo, params)
+        return self._compiled[sig]
+
+    def compile_run(self, k_ident, k_servo, params):
+        """Lower and compile ``identify`` and ``servo`` for these (abstract or concrete)
+        inputs, the two compiles in two threads -> (identify, servo) compiled callables."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        ident_jit = self._batched("identify", self.kernels.identify, 2)
+        servo_jit = self._servo_jit()
+        ident_shape = jax.eval_shape(ident_jit, k_ident, params)
+        with ThreadPoolExecutor(2) as pool:
+            a = pool.submit(lambda: ident_jit.lower(k_ident, params).compile())
+            b = pool.submit(lambda: servo_jit.lower(k_servo, ident_shape, params).compile())
+            return a.result(), b.result()
 
     # ---- benchmark path: init, donated fixed-length chunks, metrics -------------------------
 

@@ -244,20 +244,33 @@ class WorldKernels:
             init = (ref.state, ref.obs_state, k_loop, eye, jnp.zeros((), bool))
             return jax.lax.scan(body, init, u_seq)[1]
 
-        def refine_pass(_, P0):
+        def refine(P0, S_seq):
             # the reference depth re-measured through the poses (refine_reference_points)
-            S = jnp.concatenate([jnp.where(valid0, P0[:, 2], jnp.nan)[None], sequence(P0)[4]])
+            S = jnp.concatenate([jnp.where(valid0, P0[:, 2], jnp.nan)[None], S_seq])
             count = jnp.sum(jnp.isfinite(S), axis=0)
             z = jnp.nanmedian(jnp.where(count[None] >= 5, S, 0.0), axis=0)
             use = valid0 & (count >= 5) & jnp.isfinite(z)
             rays = P0 / jnp.where(P0[:, 2:3] > 0, P0[:, 2:3], 1.0)
             return jnp.where(use[:, None], rays * z[:, None], P0)
 
-        # A loop, not a Python for: the sequence (120 engine steps in a scan) is then one copy
-        # in the program however many passes there are (compile time).
-        P0 = jax.lax.fori_loop(0, cfg.reference_passes, refine_pass, P0)
+        def one_pass(i, carry):
+            # passes 0 … reference_passes−1 refine P0 through the poses; the last pass's poses
+            # (against the final P0) are the identification's
+            P0, _ = carry
+            seq = sequence(P0)
+            P0 = jnp.where(i < cfg.reference_passes, refine(P0, seq[4]), P0)
+            return P0, seq[:4]
+
+        # A loop, not a Python for: the sequence (120 engine steps in a scan) is then ONE copy
+        # in the program however many passes there are (trace, lowering and compile time).
+        T = u_seq.shape[0]
+        f32 = jnp.float32
+        first = (jnp.zeros((T, 3, 3), f32), jnp.zeros((T, 3), f32), jnp.zeros(T, bool),
+                 jnp.zeros(T, jnp.int32))  # fmt: skip
+        P0, (R_k, t_k, ok_k, inl_k) = jax.lax.fori_loop(
+            0, cfg.reference_passes + 1, one_pass, (P0, first)
+        )
         ref.fields["P0"] = P0
-        R_k, t_k, ok_k, inl_k, _ = sequence(P0)
         # Frame 0 is the reference itself: identity, exactly.
         R_all = jnp.concatenate([jnp.eye(3, dtype=R_k.dtype)[None], R_k])
         t_all = jnp.concatenate([jnp.zeros((1, 3), t_k.dtype), t_k])
@@ -497,8 +510,14 @@ class WorldKernels:
         problem, carry = self.servo_init(key, ident, params)
         return self.finish(problem, self.advance(problem, carry, num_steps))
 
+    @staticmethod
+    def run_keys(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """A world's key -> (identification key, servo key), as ``run`` splits it."""
+        k_ident, k_servo = jax.random.split(key)
+        return k_ident, k_servo
+
     def run(self, key, params: SweepParams) -> tuple[IdentResult, ServoMetrics]:
         """Identification then ``servo_steps`` servo steps; the key is split in two."""
-        k_ident, k_servo = jax.random.split(key)
+        k_ident, k_servo = self.run_keys(key)
         ident = self.identify(k_ident, params)
         return ident, self.servo(k_servo, ident, params, self.config.servo_steps)

@@ -61,10 +61,14 @@ def hlo_counts(text: str) -> dict:
 # Loops of a static trip count (``scan``; ``fori_loop`` with Python bounds) are allowed: they
 # keep the program small. They are not free on a GPU either (an H100 profile shows a predicate
 # copy per iteration, docs/engine_speed.md), which the kernel count measured there shows.
-FORBIDDEN_IN_STEP = frozenset(
+# The identification rollout may loop (``while``/``cond`` stay allowed there) but holds no
+# library linear algebra either: on a GPU a batched ``svd`` of a tall (T × 3) matrix is one
+# cuSOLVER ``gesvd`` call per world (the batched Jacobi solver takes only up to 32 × 32).
+LIBRARY_LINALG = frozenset(
     {"lu", "triangular_solve", "cholesky", "eigh", "svd", "qr", "lu_pivots_to_permutation",
-     "schur", "eig", "while", "cond"}
+     "schur", "eig"}
 )  # fmt: skip
+FORBIDDEN_IN_STEP = LIBRARY_LINALG | {"while", "cond"}
 
 
 def _sub_jaxprs(eqn):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
 
@@ -101,3 +102,101 @@ def sym3_eigvalsh(C: jnp.ndarray) -> jnp.ndarray:
     lo = jnp.where(has, q + 2.0 * p * jnp.cos(phi + 2.0 * math.pi / 3.0), q)
     mid = 3.0 * q - hi - lo
     return jnp.stack([lo, mid, hi])
+
+
+# ---- thin SVD of a tall matrix with few columns -----------------------------------------------
+# ``jnp.linalg.svd`` of a (T, 3) or (T, 6) matrix is, on a GPU, one cuSOLVER ``gesvd`` call per
+# matrix (the batched Jacobi solver takes only matrices up to 32 × 32): under ``vmap`` over
+# thousands of worlds a host-side loop of thousands of library calls. Below, the same
+# factorisation in branch-free array arithmetic that vmaps into a few fused kernels: Householder
+# QR of the tall matrix (m reflections), then one-sided (Hestenes) Jacobi on the m × m triangle,
+# a fixed number of cyclic sweeps (Golub & Van Loan, 4th ed., Alg. 5.2.1 and Sec. 8.6.3). Both
+# are backward stable, so the singular values come out to about float32 ε·σ_max, as LAPACK's.
+
+
+def _colsum(X: jnp.ndarray) -> jnp.ndarray:
+    return jnp.sum(X, axis=0)
+
+
+def thin_svd(A: jnp.ndarray, sweeps: int | None = None):
+    """A (n, m), m small and static -> (U (n, m), s (m,) descending, Vh (m, m)), A = U diag(s) Vh,
+    as ``jnp.linalg.svd(A, full_matrices=False)`` (singular vectors up to sign).
+
+    n < m is allowed (zero rows are appended internally and U is cut back to n rows; s then has
+    m − n exact zeros at the end). ``sweeps`` (default 6 for m ≤ 3, else 10) cyclic Jacobi sweeps;
+    convergence is quadratic, so these are several more than float32 needs. A zero column gives
+    a zero singular value and a zero column of U. Non-finite input gives non-finite output.
+    """
+    n0, m = A.shape
+    if n0 < m:
+        A = jnp.concatenate([A, jnp.zeros((m - n0, m), A.dtype)])
+    n = A.shape[0]
+    sweeps = (6 if m <= 3 else 10) if sweeps is None else sweeps
+    rows = jnp.arange(n)
+    R = A
+    reflectors = []
+    for j in range(m):  # Householder: zero column j below the diagonal
+        x = jnp.where(rows >= j, R[:, j], 0.0)
+        norm_x = jnp.sqrt(jnp.sum(x * x))
+        alpha = jnp.where(x[j] < 0, norm_x, -norm_x)  # v = x − α e_j without cancellation
+        v = x - alpha * (rows == j)
+        vv = jnp.sum(v * v)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        R = R - (beta * v)[:, None] * _colsum(v[:, None] * R)[None, :]
+        reflectors.append((v, beta))
+    # columns of the triangle (exact zeros below the diagonal) and of V = I, as rows of (m, m)
+    Bt = jnp.stack([jnp.where(jnp.arange(m) <= j, R[:m, j], 0.0) for j in range(m)])
+    Vt = jnp.eye(m, dtype=A.dtype)
+
+    def sweep(_, BV):  # one cyclic sweep: rotate every column pair until they are orthogonal
+        B, V = list(BV[0]), list(BV[1])
+        for p in range(m):
+            for q in range(p + 1, m):
+                a, b = jnp.sum(B[p] * B[p]), jnp.sum(B[q] * B[q])
+                g = jnp.sum(B[p] * B[q])
+                rot = jnp.abs(g) > 1e-30
+                zeta = jnp.clip((b - a) / (2.0 * jnp.where(rot, g, 1.0)), -1e18, 1e18)
+                t = jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta))
+                t = jnp.where(rot, t, 0.0)
+                c = 1.0 / jnp.sqrt(1.0 + t * t)
+                s = c * t
+                B[p], B[q] = c * B[p] - s * B[q], s * B[p] + c * B[q]
+                V[p], V[q] = c * V[p] - s * V[q], s * V[p] + c * V[q]
+        return jnp.stack(B), jnp.stack(V)
+
+    # A loop of static trip count (a scan): one copy of the sweep in the program.
+    Bt, Vt = jax.lax.fori_loop(0, sweeps, sweep, (Bt, Vt))
+    B = list(Bt)
+    V = list(Vt)
+    sv = jnp.stack([jnp.sqrt(jnp.sum(b * b)) for b in B])  # (m,)
+    # Descending order without a sort: each column's rank among the others (ties by index).
+    idx = jnp.arange(m)
+    tie = (sv[None, :] == sv[:, None]) & (idx[None, :] < idx[:, None])
+    before = (sv[None, :] > sv[:, None]) | tie
+    rank = jnp.sum(before, axis=1)  # (m,): the position of column i in the sorted order
+    perm = (rank[:, None] == idx[None, :]).astype(A.dtype)  # perm[i, r] = 1 where i goes to r
+    s_sorted = _colsum(perm * sv[:, None])
+    if n0 < m:  # rank ≤ n0: the last m − n0 values are rounding residue, stated as exact zeros
+        s_sorted = jnp.where(idx < n0, s_sorted, 0.0)
+    Vm = jnp.stack(V, axis=1)  # (m, m), columns = right singular vectors
+    Um = jnp.stack([b / jnp.where(sv[i] > 0, sv[i], 1.0) for i, b in enumerate(B)], axis=1)
+    V_sorted = jnp.sum(Vm[:, :, None] * perm[None, :, :], axis=1)
+    Um_sorted = jnp.sum(Um[:, :, None] * perm[None, :, :], axis=1)
+    U = jnp.concatenate([Um_sorted, jnp.zeros((n - m, m), A.dtype)])  # Q applied below
+    for v, beta in reversed(reflectors):
+        U = U - (beta * v)[:, None] * _colsum(v[:, None] * U)[None, :]
+    return U[:n0], s_sorted, V_sorted.T
+
+
+def lstsq(A: jnp.ndarray, B: jnp.ndarray, rcond: float | None = None) -> jnp.ndarray:
+    """Minimum-norm least-squares X (m, k) of A (n, m) X ≈ B (n, k) through ``thin_svd``, with
+    ``jnp.linalg.lstsq``'s cut-off: singular values ≤ rcond · σ_max count as zero (default
+    rcond = float ε · max(n, m))."""
+    n, m = A.shape
+    if rcond is None:
+        rcond = float(jnp.finfo(A.dtype).eps) * max(n, m)
+    U, s, Vh = thin_svd(A)
+    keep = s > rcond * s[0]
+    inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    UtB = jnp.sum(U[:, :, None] * B[:, None, :], axis=0)  # (m, k)
+    return jnp.sum(Vh[:, :, None] * (inv[:, None] * UtB)[:, None, :], axis=0)

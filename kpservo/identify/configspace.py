@@ -34,7 +34,7 @@ import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, static_field
 from kpservo.geometry import Pose, so3
-from kpservo.geometry.smallmat import matvec
+from kpservo.geometry.smallmat import matvec, spd_solve, thin_svd
 
 # Noise floors: the RMS amplitude of the centred samples along one principal direction below
 # which it counts as noise. Translation 5 mm: between KU pose noise (≈ 1 mm per axis on
@@ -204,8 +204,9 @@ def _principal(X: jnp.ndarray, w: jnp.ndarray, centre: bool):
     Xc = (X - mean) * w[:, None]
     if Xc.shape[0] < 3:  # keep σ (3,) for T = 2: zero rows change no singular value
         Xc = jnp.concatenate([Xc, jnp.zeros((3 - Xc.shape[0], 3), Xc.dtype)])
-    # The paper's SVD of the 3×T matrix, taken as (T, 3) so U's columns come out as Vᵀ's rows.
-    _, sv, Vh = jnp.linalg.svd(Xc, full_matrices=False)
+    # The paper's SVD of the 3×T matrix, taken as (T, 3) so U's columns come out as Vᵀ's rows
+    # (``thin_svd``: array arithmetic, not one library call per world under vmap on a GPU).
+    _, sv, Vh = thin_svd(Xc)
     evecs = Vh.T
     idx = jnp.argmax(jnp.abs(evecs), axis=0)
     sign = jnp.where(evecs[idx, jnp.arange(3)] < 0.0, -1.0, 1.0)
@@ -215,7 +216,7 @@ def _principal(X: jnp.ndarray, w: jnp.ndarray, centre: bool):
 def _input_basis(U: jnp.ndarray) -> jnp.ndarray:
     """(K, m) weighted inputs -> (K, m) orthonormal basis of their column span, the columns of
     negligible singular value zeroed (rank-safe)."""
-    Uq, s, _ = jnp.linalg.svd(U, full_matrices=False)
+    Uq, s, _ = thin_svd(U)
     return Uq * (s > 1e-6 * jnp.max(s))
 
 
@@ -303,7 +304,8 @@ def _solve_pivot(R, t, w, ref_centroid, criterion, reg_rel, reg_abs, inputs=None
     G = jnp.einsum("k,kij,kil->jl", ww, A, A)
     h = -jnp.einsum("k,kij,ki->j", ww, A, b)
     lam = reg_rel * jnp.trace(G) / 3.0 + reg_abs * jnp.maximum(jnp.sum(ww), 1.0)
-    return jnp.linalg.solve(G + lam * eye, h + lam * ref_centroid)
+    # G + λI is SPD for λ > 0 (λ ≥ reg_abs > 0 by default): an unrolled LDLᵀ, no library LU.
+    return spd_solve(G + lam * eye, h + lam * ref_centroid)
 
 
 def discover_config_space(

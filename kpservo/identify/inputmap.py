@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 from kpservo._struct import pytree_dataclass, replace
 from kpservo.geometry import so3
+from kpservo.geometry.smallmat import lstsq, thin_svd
 
 DEFAULT_MAX_COND = 100.0  # on equilibrated inputs; random independent inputs give ≈ 1–3
 _IRLS_ITERS = 20
@@ -92,8 +93,7 @@ def _fit_core(
         sw = jnp.sqrt(weights)[:, None]
         A = jnp.concatenate([sw * Ue / jnp.sqrt(n), inactive])
         B = jnp.concatenate([sw * Y / jnp.sqrt(n), jnp.zeros((U.shape[1], Y.shape[1]), Y.dtype)])
-        X, _, _, _ = jnp.linalg.lstsq(A, B)
-        return X  # (m, d) = (M D)ᵀ in equilibrated inputs
+        return lstsq(A, B)  # (m, d) = (M D)ᵀ in equilibrated inputs (thin_svd, no library)
 
     X = solve(w)
     if robust:
@@ -121,7 +121,7 @@ def _fit_core(
     # Conditioning of the active inputs: data rows scaled 1/√n give unit-norm active columns;
     # the appended identity rows give inactive columns singular value 1 (orthogonal to the rest).
     A_w = jnp.concatenate([jnp.sqrt(w)[:, None] * Ue / jnp.sqrt(n), inactive])
-    sv = jnp.linalg.svd(A_w, compute_uv=False)
+    sv = thin_svd(A_w)[1]
     smax = jnp.max(sv)
     smin = jnp.min(sv)
     cond = jnp.where(smin > rank_tol * smax, smax / jnp.where(smin > 0, smin, 1.0), jnp.inf)

@@ -16,7 +16,8 @@ import jax
 import pytest
 
 from kpservo.batch import EngineConfig, make_engine, make_params
-from kpservo.batch.profiling import FORBIDDEN_IN_STEP, hlo_counts, jaxpr_report
+from kpservo.batch.engine import _broadcast_params
+from kpservo.batch.profiling import FORBIDDEN_IN_STEP, LIBRARY_LINALG, hlo_counts, jaxpr_report
 
 # Measured 2026-12-21 (this commit's step, B = 4): 10,292 equations; 1,134 fusions and 0 library
 # calls in the CPU-compiled one-step program.
@@ -73,3 +74,11 @@ def test_the_compiled_one_step_program_stays_small(step_inputs):
     counts = hlo_counts(text)
     assert counts["custom_calls"] == 0, counts
     assert counts["fusions"] <= STEP_CPU_FUSION_BUDGET, counts
+
+
+def test_identification_has_no_library_linear_algebra():
+    eng = make_engine(EngineConfig(), devices=1)
+    keys = jax.random.split(jax.random.key(1), 2)
+    params = _broadcast_params(make_params(), 2)
+    report = jaxpr_report(jax.make_jaxpr(jax.vmap(eng.kernels.identify))(keys, params))
+    assert not set(report["primitives"]) & LIBRARY_LINALG, report["primitives"]

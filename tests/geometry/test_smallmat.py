@@ -5,7 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kpservo.geometry.smallmat import matmul, matvec, rows_times, spd_solve, sym3_eigvalsh
+from kpservo.geometry.smallmat import (
+    lstsq,
+    matmul,
+    matvec,
+    rows_times,
+    spd_solve,
+    sym3_eigvalsh,
+    thin_svd,
+)
 
 _solve = jax.jit(spd_solve)
 _eig = jax.jit(sym3_eigvalsh)
@@ -93,3 +101,49 @@ def test_the_spread_test_tells_a_line_from_a_thin_strip():
             C = _sym(rng, eigs)
             lam_max = float(_eig(jnp.asarray(C, jnp.float32))[2])
             assert (np.trace(C) - lam_max > 1e-4 * lam_max) == expect, eigs
+
+
+# ---- thin_svd / lstsq against NumPy's LAPACK (float64) -------------------------------------
+
+
+@pytest.mark.parametrize("shape", [(121, 3), (120, 6), (126, 6), (6, 6), (3, 3), (2, 3), (40, 1)])
+def test_thin_svd_matches_lapack_on_badly_scaled_columns(shape):
+    rng = np.random.default_rng(sum(shape))
+    A = rng.normal(size=shape)
+    A *= np.logspace(2, -3, shape[1])  # column scales 100 … 0.001: σ spread over 5 decades
+    A = A.astype(np.float32)
+    U, s, Vh = (np.asarray(x, np.float64) for x in jax.jit(thin_svd)(A))
+    s_ref = np.linalg.svd(A.astype(np.float64), compute_uv=False)
+    k = min(shape)
+    assert np.all(np.diff(s) <= 0)  # descending
+    # every singular value to a few float32 ε of itself (high relative accuracy), not only of σ_max
+    np.testing.assert_allclose(s[:k], s_ref, rtol=2e-6, atol=1e-6 * s_ref[0] * 1e-3)
+    assert np.all(s[k:] == 0.0)
+    np.testing.assert_allclose((U * s) @ Vh, A, atol=5e-6 * s_ref[0])
+    np.testing.assert_allclose(Vh @ Vh.T, np.eye(shape[1]), atol=2e-6)
+    np.testing.assert_allclose((U[:, :k]).T @ U[:, :k], np.eye(k), atol=2e-6)
+
+
+def test_thin_svd_of_rank_deficient_and_zero_matrices():
+    A = np.zeros((30, 3), np.float32)
+    U, s, Vh = jax.jit(thin_svd)(A)
+    assert np.all(np.asarray(s) == 0) and np.all(np.isfinite(U)) and np.all(np.isfinite(Vh))
+    rng = np.random.default_rng(3)
+    B = rng.normal(size=(50, 4)).astype(np.float32)
+    B[:, 3] = B[:, 0] - 2 * B[:, 1]  # rank 3
+    s = np.asarray(jax.jit(thin_svd)(B)[1])
+    assert s[3] < 1e-6 * s[0] and s[2] > 0.1
+    bad = B.copy()
+    bad[4, 2] = np.nan
+    assert not np.all(np.isfinite(np.asarray(jax.jit(thin_svd)(bad)[1])))
+
+
+def test_lstsq_matches_numpy_min_norm_solution():
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(80, 5)).astype(np.float32)
+    Y = rng.normal(size=(80, 3)).astype(np.float32)
+    ref = np.linalg.lstsq(A.astype(np.float64), Y.astype(np.float64), rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(jax.jit(lstsq)(A, Y)), ref, atol=2e-6)
+    A[:, 4] = A[:, 0]  # rank deficient: the minimum-norm solution, as LAPACK's gelsd
+    ref = np.linalg.lstsq(A.astype(np.float64), Y.astype(np.float64), rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(jax.jit(lstsq)(A, Y)), ref, atol=2e-5)
