@@ -1,7 +1,7 @@
 """Identification for N links (``identify.articulated``) on the chain worlds, at keypoint level.
 
     python scripts/bench_articulated.py [--seeds 20] [--sets arm_rrr arm_rpr random]
-        [--out results/bench_articulated.json]
+        [--out results/bench_articulated.json] [--no-sturm]
     python scripts/bench_articulated.py --merge results/bench_articulated_*.json
 
 Sets: ``arm_rrr`` and ``arm_rpr`` (seed varies the excitation, the points and the noise) and
@@ -54,7 +54,7 @@ def _structure(edges, node_link, n, types_true):
     return bool(groups_ok), bool(tree_ok), bool(types_ok)
 
 
-def run_case(config, seed: int) -> dict:
+def run_case(config, seed: int, sturm: bool = True) -> dict:
     tr = chain_tracks(config, seed, depth_sigma_rel=DEPTH_SIGMA_REL)
     n = config.num_joints
     cfg = ArticulatedConfig(segment=SegmentConfig(depth_sigma_rel=DEPTH_SIGMA_REL), dt_s=tr.dt_s)
@@ -85,7 +85,7 @@ def run_case(config, seed: int) -> dict:
         m_err = float(np.max(np.abs(np.abs(M) - np.eye(n))))
     t1 = time.perf_counter()
     sturm_exact = False
-    if seg.num_groups >= 2:
+    if sturm and seg.num_groups >= 2:
         sturm_cfg = SturmConfig(sigma_pos_m=0.01, sigma_rot_rad=0.05)
         tree = learn_kinematic_tree(seg.R, seg.t, seg.pose_ok, root=0, config=sturm_cfg)
         s_link = _group_map(tr.labels, seg.labels, np.arange(seg.num_groups))
@@ -139,6 +139,7 @@ def main() -> None:
     ap.add_argument("--sets", nargs="+", default=["arm_rrr", "arm_rpr", "random"])
     ap.add_argument("--out", type=Path, default=Path("results/bench_articulated.json"))
     ap.add_argument("--merge", nargs="+", type=Path, help="combine earlier outputs into --out")
+    ap.add_argument("--no-sturm", action="store_true", help="skip the Sturm et al. baseline")
     args = ap.parse_args()
     if args.merge:
         out = {"sets": {}}
@@ -154,7 +155,7 @@ def main() -> None:
     for name in args.sets:
         cases = []
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            c = run_case(make[name](seed), seed)
+            c = run_case(make[name](seed), seed, sturm=not args.no_sturm)
             cases.append(c)
             out["sets"][name] = {"summary": _summary(cases), "cases": cases}
             args.out.write_text(json.dumps(out, indent=1))

@@ -7,23 +7,32 @@ Method:
 
 1. ``segment.segment_rigid_groups`` splits the keypoints into rigid groups (the static
    background one of them) and gives each group's pose G_g(k) = (R, t) relative to frame 0
-   (RANSAC-KU per group per frame; p_k = R p_0 + t).
+   (RANSAC-KU per group per frame, refined under the anisotropic depth noise: ``refine``;
+   p_k = R p_0 + t). A moving group that holds two bodies (two links whose relative motion is
+   too small for the pairwise test, keypoint by keypoint) is split in two (``split``) where
+   the halves' relative motion has a dimension by the test of step 2.
 2. Every pair (a, b) gives the relative motion Δ_k = G_a(k)⁻¹ G_b(k): b's frame-0 points mapped
    into a's frame-0 coordinates, i.e. the camera frame at frame 0, so axes come out in the
    camera frame directly. ``configspace.discover_config_space`` (the paper's rule, pivot
-   compensated, the commands' R² test) gives its dimensions (d_r, d_t).
+   compensated, the commands' R² test) gives its dimensions (d_r, d_t), both ways (a → b and
+   b → a, each pivot on the moving group): the fewer, but rigid only when both ways say so.
 3. The kinematic tree is the spanning tree of least total DoF (Prim over cost d_r + d_t, ties
    broken by the pair's residual off its active directions, in noise floors), rooted at the
-   static background (the camera when no group is static).
-4. Per tree edge (parent → child, recomputed in that direction): type "revolute" (d_r = 1,
-   d_t = 0), "prismatic" (d_r = 0, d_t = 1), "rigid" (0, 0), else ``"r{d_r}t{d_t}"`` as found.
-   Axis (unit, camera frame at frame 0): revolute, the principal axis-angle direction; prismatic,
-   the principal displacement direction; sign fixed so that the component of largest magnitude
-   is positive (``configspace._principal``). q is then the right-handed rotation of the child
-   about +axis (radians), or its displacement along +axis (metres), relative to the parent and
-   to frame 0 (q = 0 at frame 0). A revolute joint's point on the axis line is the pivot of the
-   pivot compensation (the child's material point that moves least, regularised toward the
-   child's keypoint centroid along the axis).
+   static background (the camera when no group is static). A rigid edge between two groups is
+   one body found twice: they are merged, and steps 1–3 run again on the merged groups.
+4. Per tree edge (parent → child, recomputed in that direction, or the reverse one's answer
+   when that has fewer non-zero DoF): type "revolute" (d_r = 1, d_t = 0), "prismatic"
+   (d_r = 0, d_t = 1), "rigid" (0, 0), else ``"r{d_r}t{d_t}"`` as found. Axis (unit, camera
+   frame at frame 0): revolute, the principal axis-angle direction; prismatic, the principal
+   displacement direction; sign fixed so that the component of largest magnitude is positive
+   (``configspace._principal``). q is then the right-handed rotation of the child about +axis
+   (radians), or its displacement along +axis (metres), relative to the parent and to frame 0
+   (q = 0 at frame 0). A revolute joint's point on the axis line is the pivot of the pivot
+   compensation (the child's material point that moves least, regularised toward the child's
+   keypoint centroid along the axis). Then every revolute/prismatic joint is fitted again over
+   all frames at once on the child's keypoints (``jointfit``: axis, point, q and the child's
+   points under the depth-noise model, on the parent's motion as fitted along the tree), which
+   keeps the sign of the axis.
 5. q stacked over the joints (every active coordinate of each edge; one per revolute/prismatic
    joint) and M of q̇ = M u by least squares over all joints (``inputmap.fit_input_map_report``;
    the commands need not map one-to-one onto joints).
@@ -48,7 +57,14 @@ from kpservo.identify.configspace import (
     discover_config_space,
 )
 from kpservo.identify.inputmap import InputMapFit, fit_input_map_report
-from kpservo.identify.segment import Segmentation, SegmentConfig, segment_rigid_groups
+from kpservo.identify.jointfit import fit_joint
+from kpservo.identify.segment import (
+    Segmentation,
+    SegmentConfig,
+    regroup,
+    segment_rigid_groups,
+)
+from kpservo.identify.split import propose_split
 
 # Translation floor of a pair's relative motion, 1 cm (the single-body default is 5 mm): the
 # relative pose of two groups of 30–40 keypoints at 1 % depth noise (arm_rrr, seed 0) left
@@ -70,6 +86,10 @@ class ArticulatedConfig:
             poses of two noisy groups are noisier than one group's pose).
         min_explained: R² of a direction's increments on the commands for it to count as motion.
         min_common_frames: pairs co-visible (both poses ok) in fewer frames are not compared.
+        joint_fit: refit each revolute/prismatic joint over all frames at once on the child's
+            keypoints (``jointfit``).
+        split: try to split every moving group in two (``split``; kept where the halves move
+            relative to each other).
     """
 
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
@@ -79,6 +99,8 @@ class ArticulatedConfig:
     noise_floor_r_rad: float = TRACKED_NOISE_FLOOR_R_RAD
     min_explained: float = DEFAULT_MIN_EXPLAINED
     min_common_frames: int = 10
+    joint_fit: bool = True
+    split: bool = True
 
     def __post_init__(self) -> None:
         if not self.dt_s > 0:
@@ -248,19 +270,47 @@ def _prim(dof: np.ndarray, res: np.ndarray, root: int) -> list[tuple[int, int]]:
     return edges
 
 
+_ONE_DOF = ("revolute", "prismatic")
+
+
 def _joint_type(d_r: int, d_t: int) -> str:
     return {(1, 0): "revolute", (0, 1): "prismatic", (0, 0): "rigid"}.get(
         (d_r, d_t), f"r{d_r}t{d_t}"
     )
 
 
-def _make_joint(parent, child, R, t, ok, U, c_ref, cfg) -> Joint:
+def _both_ways(R, t, a, b, ok, U, c_a, c_b, cfg):
+    """The pair's space from a → b and from b → a (reference point the moving group's
+    centroid) -> (space a → b, space b → a)."""
+    Rr, tr = relative_poses(R[a], t[a], R[b], t[b])
+    Rv, tv = relative_poses(R[b], t[b], R[a], t[a])
+    return _pair_space(Rr, tr, ok, U, c_b, cfg), _pair_space(Rv, tv, ok, U, c_a, cfg)
+
+
+def _pair_dof(fwd: ConfigSpace, rev: ConfigSpace) -> int:
+    """A pair's DoF from both directions: the fewer, except that rigid must hold both ways
+    (one direction's pivot can hide a motion that the commands' R² test then misses)."""
+    if min(fwd.d, rev.d) == 0:
+        return max(fwd.d, rev.d)
+    return min(fwd.d, rev.d)
+
+
+def _make_joint(parent, child, R, t, ok, U, centroids, cfg, obs=None, motions=None) -> Joint:
+    """The tree edge parent → child; with ``obs`` (the child's observations, ``_tree``) the
+    joint is refitted by ``jointfit`` on the parent's motion in ``motions`` (node -> (R, t),
+    updated with the child's). When the reverse direction explains the motion with fewer
+    (non-zero) DoF and ``jointfit`` is on, its revolute/prismatic answer is the start (the
+    same line in the frame-0 camera frame, q negated)."""
     Rr, tr = relative_poses(R[parent], t[parent], R[child], t[child])
-    space = _pair_space(Rr, tr, ok, U, c_ref, cfg)
+    space, rev = _both_ways(R, t, parent, child, ok, U, centroids[parent], centroids[child], cfg)
+    sign = 1.0
+    if obs is not None and 0 < rev.d < space.d and _joint_type(rev.d_r, rev.d_t) in _ONE_DOF:
+        space, sign = rev, -1.0
+        Rr, tr = relative_poses(R[child], t[child], R[parent], t[parent])
     d_r, d_t = space.d_r, space.d_t
     kind = _joint_type(d_r, d_t)
     q6 = np.asarray(space.to_configs(jnp.asarray(Rr), jnp.asarray(tr)), float)
-    q = np.asarray(space.trim(jnp.asarray(q6)), float)
+    q = sign * np.asarray(space.trim(jnp.asarray(q6)), float)
     q = np.where(ok[:, None], q, np.nan)
     axis, point = np.zeros(3), None
     if kind == "revolute":
@@ -268,6 +318,17 @@ def _make_joint(parent, child, R, t, ok, U, c_ref, cfg) -> Joint:
         point = np.asarray(space.pivot, float)
     elif kind == "prismatic":
         axis = np.asarray(space.axes_t[:, 0], float)
+    if obs is not None and kind in _ONE_DOF:
+        # the joint over all frames at once on the child's keypoints (``jointfit``)
+        Pc, use, Xc = obs
+        Ra, ta = motions.get(parent, (R[parent], t[parent]))
+        axis, point, qc, motion = fit_joint(
+            kind, Pc, use & ok[:, None], Ra, ta, Xc, axis, point, q[:, 0],
+            cfg.segment.depth_sigma_rel, cfg.segment.lateral_sigma_m,
+        )  # fmt: skip
+        q = qc[:, None]
+        if motion is not None:
+            motions[child] = motion
     return Joint(parent, child, kind, d_r, d_t, axis, point, q, ok, _residual(space, cfg), space)
 
 
@@ -286,8 +347,73 @@ def identify_articulated(
     """
     cfg = config or ArticulatedConfig()
     P, visible, U = _check(P, visible, U, cfg)
-    T = P.shape[0]
     seg = segment_rigid_groups(P, visible, cfg.segment)
+    if cfg.split:
+        seg = _split_groups(P, visible, U, seg, cfg)
+    while True:
+        node_group, joints, dof, res = _tree(seg, P, visible, U, cfg)
+        # a rigid edge between two groups: one body split in two; merge them and fit again
+        rigid = [j for j in joints if j.joint_type == "rigid" and node_group[j.parent] >= 0]
+        if not rigid or seg.num_groups <= 2:
+            break
+        labels = seg.labels.copy()
+        for j in rigid:
+            labels[labels == node_group[j.child]] = node_group[j.parent]
+        seg = regroup(P, visible, labels, cfg.segment)
+    if all(j.joint_type == "rigid" for j in joints):
+        raise ValueError(
+            "nothing moves: every pair of rigid groups has a 0-dimensional relative "
+            "configuration space (no joint to identify)"
+        )
+    cols = [j.q for j in joints]
+    q = np.concatenate(cols, axis=1)
+    q_joint = np.concatenate([np.full(c.shape[1], i) for i, c in enumerate(cols)])
+    q_valid = np.all(np.isfinite(q), axis=1)
+    step_ok = q_valid[1:] & q_valid[:-1]
+    fit = fit_input_map_report(
+        jnp.asarray(np.where(q_valid[:, None], q, 0.0)), jnp.asarray(U), cfg.dt_s,
+        valid=jnp.asarray(step_ok),
+    )  # fmt: skip
+    return ArticulatedModel(
+        seg, node_group, joints, dof, res, q, q_joint, q_valid, np.asarray(fit.M, float), fit
+    )
+
+
+def _split_groups(P, visible, U, seg: Segmentation, cfg: ArticulatedConfig, max_splits=4):
+    """Moving groups that hold two bodies, split (``split.propose_split``) where the two
+    halves' relative motion has a dimension (the pair test of step 2, the commands' R² test
+    included); a half of one body moves rigidly with the other and is kept whole."""
+    tried: set = set()
+    for _ in range(max_splits):
+        sizes = np.bincount(seg.labels[seg.labels >= 0], minlength=seg.num_groups)
+        for g in np.argsort(-sizes):
+            key = tuple(np.flatnonzero(seg.labels == g))
+            if not seg.moving[g] or key in tried:
+                continue
+            tried.add(key)
+            prop = propose_split(P, visible, seg, int(g), cfg.segment)
+            if prop is None:
+                continue
+            a, b, fa, fb = prop
+            m = fa[2] & fb[2]
+            if m.sum() < cfg.min_common_frames:
+                continue
+            Rr, tr = relative_poses(fa[0], fa[1], fb[0], fb[1])
+            space = _pair_space(Rr, tr, m, U, np.nanmean(fb[3][b], axis=0), cfg)
+            if space.d >= 1:
+                labels = seg.labels.copy()
+                labels[b] = seg.num_groups
+                seg = regroup(P, visible, labels, cfg.segment)
+                break
+        else:
+            return seg
+    return seg
+
+
+def _tree(seg: Segmentation, P, visible, U, cfg: ArticulatedConfig):
+    """Steps 2–4 of the module docstring on a segmentation (the camera added as the root when
+    no group is static) -> (node_group, joints, pair DoF, pair residuals)."""
+    T = seg.R.shape[1]
     R, t, ok = seg.R, seg.t, seg.pose_ok
     centroids = np.array(
         [np.nanmean(seg.points0[seg.labels == g], axis=0) for g in range(seg.num_groups)]
@@ -307,26 +433,17 @@ def identify_articulated(
             m = ok[a] & ok[b]
             if m.sum() < cfg.min_common_frames:
                 continue
-            Rr, tr = relative_poses(R[a], t[a], R[b], t[b])
-            space = _pair_space(Rr, tr, m, U, centroids[b], cfg)
-            dof[a, b] = dof[b, a] = space.d
-            res[a, b] = res[b, a] = _residual(space, cfg)
+            fwd, rev = _both_ways(R, t, a, b, m, U, centroids[a], centroids[b], cfg)
+            dof[a, b] = dof[b, a] = _pair_dof(fwd, rev)
+            res[a, b] = res[b, a] = min(_residual(fwd, cfg), _residual(rev, cfg))
     edges = _prim(dof, res, root=0)
-    joints = [_make_joint(p, c, R, t, ok[p] & ok[c], U, centroids[c], cfg) for p, c in edges]
-    if all(j.joint_type == "rigid" for j in joints):
-        raise ValueError(
-            "nothing moves: every pair of rigid groups has a 0-dimensional relative "
-            "configuration space (no joint to identify)"
-        )
-    cols = [j.q for j in joints]
-    q = np.concatenate(cols, axis=1)
-    q_joint = np.concatenate([np.full(c.shape[1], i) for i, c in enumerate(cols)])
-    q_valid = np.all(np.isfinite(q), axis=1)
-    step_ok = q_valid[1:] & q_valid[:-1]
-    fit = fit_input_map_report(
-        jnp.asarray(np.where(q_valid[:, None], q, 0.0)), jnp.asarray(U), cfg.dt_s,
-        valid=jnp.asarray(step_ok),
-    )  # fmt: skip
-    return ArticulatedModel(
-        seg, node_group, joints, dof, res, q, q_joint, q_valid, np.asarray(fit.M, float), fit
-    )
+    obs = []
+    for g in node_group:
+        m = seg.labels == g
+        use = visible[:, m] & np.isfinite(seg.points0[m, 0])[None]
+        obs.append(None if g < 0 or not cfg.joint_fit else (P[:, m], use, seg.points0[m]))
+    motions: dict = {}  # node -> its motion as fitted along the tree (``jointfit``)
+    joints = [
+        _make_joint(p, c, R, t, ok[p] & ok[c], U, centroids, cfg, obs[c], motions) for p, c in edges
+    ]
+    return node_group, joints, dof, res

@@ -33,9 +33,10 @@ with the pairwise rigidity of step 1 in place of random proposals.
 
 Decisions: a scene in which nothing moves (all keypoints explained by the identity motion) is a
 ``ValueError`` ("nothing moves"), as the feature's specification asks; one moving group without
-background is a valid answer (num_groups = 1). A set of ≥ 2 mutually rigid keypoints that moves
-like no group but is smaller than ``min_group_size`` is a ``ValueError`` too (a pose needs 3
-points): the scene has more groups than its keypoints can support.
+background is a valid answer (num_groups = 1). A set of ≥ 2 mutually rigid keypoints left over
+at the end, smaller than ``min_group_size``, joins the group whose motion explains most of its
+frames when that is a majority (``_absorb_small``); one that moves like no group is a
+``ValueError`` (a pose needs 3 points): the scene has more groups than its keypoints support.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpservo.geometry.ransac import ransac_kabsch
-from kpservo.identify import rigidity
+from kpservo.identify import refine, rigidity
 
 _CHI2_2_Q25 = 0.575364  # −2 ln 0.75: lower quartile of χ² with 2 degrees of freedom
 
@@ -73,6 +74,7 @@ class SegmentConfig:
         num_hypotheses: RANSAC minimal samples per frame.
         max_rounds: fit–reassign rounds (steps 2–3 of the module docstring).
         seed: base of the RANSAC keys.
+        refine: refine the final poses under the anisotropic noise model (``refine``).
     """
 
     depth_sigma_rel: float = 0.02
@@ -89,6 +91,7 @@ class SegmentConfig:
     num_hypotheses: int = 128
     max_rounds: int = 6
     seed: int = 0
+    refine: bool = True
 
     def __post_init__(self) -> None:
         if not self.depth_sigma_rel >= 0 or not self.lateral_sigma_m > 0:
@@ -223,13 +226,7 @@ class _Fitter:
         R, t, ok = self.poses(members, X)
         if not ok[0]:
             return R, t, ok & False, X
-        # gauge: frame 0 the identity, X in frame-0 coordinates
-        R0, t0 = R[0], t[0]
-        X = X @ R0.T + t0
-        R = R @ R0.T
-        t = t - np.einsum("kab,b->ka", R, t0)
-        R = np.where(ok[:, None, None], R, np.eye(3))
-        t = np.where(ok[:, None], t, 0.0)
+        R, t, X = refine.gauge_frame0(R, t, X, ok)  # frame 0 the identity
         return R, t, ok, X
 
     def score(self, R, t, ok, sigma_lat):
@@ -370,22 +367,85 @@ def segment_rigid_groups(
         groups = [labels == g for g in range(len(groups)) if np.any(labels == g)] + founded
         if stable:
             break
-    leftover = (labels < 0) & (count >= max(cfg.min_frames, cfg.core_fraction * T))
+    if not groups:
+        raise ValueError("no rigid group of ≥ 3 keypoints could be fitted in enough frames")
+    assigned = np.any(groups, axis=0)  # the groups founded in the last round count too
+    leftover = ~assigned & (count >= max(cfg.min_frames, cfg.core_fraction * T))
     if leftover.sum() >= 2:
-        for m in _propose(P, vis, cfg, leftover)[1]:
+        groups = _absorb_small(fitter, groups, _propose(P, vis, cfg, leftover)[1], cfg)
+    return _finish(P, vis, cfg, fitter, groups, f_id, count)
+
+
+def _absorb_small(fitter: _Fitter, groups, small, cfg: SegmentConfig):
+    """Clusters too small to be a group (``_propose``'s second output): each joins the group
+    whose motion explains the largest share of its members' frames when that share is a
+    majority (≥ 1/2: keypoints that the reassignment's ``accept_fraction`` left out, near a
+    joint or noisy); one that no group explains even so moves like no group, and the scene
+    has more bodies than its keypoints support (ValueError)."""
+    if not small:
+        return groups
+    fracs = []
+    for m in groups:
+        R, t, ok, X = fitter.fit_group(m)
+        fracs.append(fitter.score(R, t, ok, fitter.lateral_sigma(R, t, ok, m, X))[0])
+    groups = list(groups)
+    for m in small:
+        share = np.array([f[m].mean() for f in fracs])
+        best = int(np.argmax(share))
+        if share[best] < 0.5:
             raise ValueError(
                 f"keypoints {np.flatnonzero(m).tolist()} move rigidly together but like no group, "
                 f"and {int(m.sum())} < {cfg.min_group_size} keypoints cannot support a group"
             )
-    if not groups:
-        raise ValueError("no rigid group of ≥ 3 keypoints could be fitted in enough frames")
+        groups[best] = groups[best] | m
+    return groups
+
+
+def regroup(
+    P: np.ndarray, visible: np.ndarray, labels: np.ndarray, cfg: SegmentConfig | None = None
+) -> Segmentation:
+    """The final fits of ``segment_rigid_groups`` for given labels (N,) int (−1: unassigned),
+    e.g. after two groups were found to be one body. -> Segmentation (groups reordered: static
+    first, then largest first)."""
+    cfg = cfg or SegmentConfig()
+    P, vis = _check_inputs(P, visible)
+    T = vis.shape[0]
+    fitter = _Fitter(P, vis, cfg)
+    identity = (np.tile(np.eye(3), (T, 1, 1)), np.zeros((T, 3)), np.ones(T, bool))
+    f_id, _, _, count = fitter.score(*identity, cfg.lateral_sigma_m)
+    groups = [labels == g for g in np.unique(labels[labels >= 0])]
     return _finish(P, vis, cfg, fitter, groups, f_id, count)
+
+
+def fit_members(P: np.ndarray, visible: np.ndarray, members: np.ndarray, cfg: SegmentConfig):
+    """One group's motion from its members (N,) bool, as ``segment_rigid_groups`` fits it at
+    the end (RANSAC-KU, then ``refine``). -> (R (T, 3, 3), t (T, 3), ok (T,), X (N, 3), σ_l:
+    the lateral noise measured on the members)."""
+    P, vis = _check_inputs(P, visible)
+    return _fit_refined(_Fitter(P, vis, cfg), members)
+
+
+def _fit_refined(fitter: _Fitter, m: np.ndarray):
+    """-> (R, t, ok, X, σ_l) of the group m: RANSAC-KU fits, refined (``refine``) when
+    ``cfg.refine``; X the refined frame-0 points of the members."""
+    cfg, P, vis = fitter.cfg, fitter.P, fitter.vis
+    Rg, tg, okg, Xg = fitter.fit_group(m)
+    sigma_lat = fitter.lateral_sigma(Rg, tg, okg, m, Xg)
+    if cfg.refine and okg[0]:
+        use = vis & okg[:, None] & m[None] & np.isfinite(Xg[:, 0])[None]
+        Rg, tg, Xr, okr = refine.refine_group(
+            P[:, m], use[:, m], Rg, tg, Xg[m], cfg.depth_sigma_rel, sigma_lat
+        )
+        okg = okg & okr
+        Xg = Xg.copy()
+        Xg[m] = np.where(use[:, m].any(0)[:, None], Xr, Xg[m])
+    return Rg, tg, okg, Xg, sigma_lat
 
 
 def _finish(P, vis, cfg, fitter, groups, f_id, count) -> Segmentation:
     """Final fits, the static test, the ordering and the nothing-moves error."""
     T, N = vis.shape
-    fits = [fitter.fit_group(m) for m in groups]
+    fits = [_fit_refined(fitter, m) for m in groups]
     moving = np.array([np.mean(f_id[m] >= cfg.accept_fraction) < 0.5 for m in groups], bool)
     if not moving.any():
         raise ValueError(
@@ -401,11 +461,11 @@ def _finish(P, vis, cfg, fitter, groups, f_id, count) -> Segmentation:
     t = np.zeros((len(order), T, 3))
     ok = np.zeros((len(order), T), bool)
     for g, i in enumerate(order):
-        Rg, tg, okg, _ = fits[i]
-        frac, _, X, _ = fitter.score(
-            Rg, tg, okg, fitter.lateral_sigma(Rg, tg, okg, groups[i], fits[i][3])
-        )
+        Rg, tg, okg, Xg, sigma_lat = fits[i]
         m = groups[i]
+        frac, _, X, _ = fitter.score(Rg, tg, okg, sigma_lat)
+        if cfg.refine and okg[0]:  # the refined (information-weighted) points of the members
+            X[m] = np.where(np.isfinite(Xg[m, :1]), Xg[m], X[m])
         labels[m] = g
         points0[m] = X[m]
         fit_fraction[m] = frac[m]

@@ -40,6 +40,8 @@ class ChainTracks:
     axes_cam: (n, 3) unit joint axes (+axis of ``chain``'s convention), camera frame, frame 0.
     points_cam: (n, 3) metres, joint positions at frame 0 (on the line for revolute).
     joint_types: (n,) str.
+    points_link, normals_link: (N, 3) each point and its surface normal in its link's frame
+        (L0 for the base and the ground); box_of: (N,) the box it lies on (−1: the ground).
     """
 
     P: np.ndarray
@@ -53,6 +55,26 @@ class ChainTracks:
     axes_cam: np.ndarray
     points_cam: np.ndarray
     joint_types: tuple[str, ...]
+    points_link: np.ndarray | None = None
+    normals_link: np.ndarray | None = None
+    box_of: np.ndarray | None = None
+
+    def keypoints(self) -> ChainKeypoints:
+        """The tracked points in their link frames, to observe them at other configurations
+        (``observe_keypoints``)."""
+        return ChainKeypoints(self.points_link, self.normals_link, self.labels, self.box_of)
+
+
+@dataclasses.dataclass(frozen=True)
+class ChainKeypoints:
+    """Keypoints fixed on the links: points_link (N, 3) and normals_link (N, 3) in the frame of
+    their link (L0 for the pedestal and the ground), labels (N,) the link, box_of (N,) the box
+    each point lies on (−1: the ground, on no box)."""
+
+    points_link: np.ndarray
+    normals_link: np.ndarray
+    labels: np.ndarray
+    box_of: np.ndarray
 
 
 def excitation(config: ChainConfig, rng: np.random.Generator, num_frames: int, hold: int = 3):
@@ -149,25 +171,15 @@ def chain_tracks(
     for k in range(T):
         for i, pose in enumerate(forward_kinematics(config, q[k], T_cam_L0)):
             Rl[i, k], tl[i, k] = as_numpy(pose)
-    P_true = np.einsum("ntab,nb->tna", Rl[labels], X) + tl[labels].transpose(1, 0, 2)
-    n_cam = np.einsum("ntab,nb->tna", Rl[labels], normals)
-    visible = np.ones((T, len(labels)), bool)
+    P_true, visible = _observe(config, Rl, tl, X, normals, labels, own, occlusion)
     intr = config.intrinsics()
-    uv = P_true[..., :2] / P_true[..., 2:3] * [intr.fx, intr.fy] + [intr.cx, intr.cy]
-    visible &= (P_true[..., 2] > 0) & np.all(
-        (uv >= 0) & (uv <= [intr.width - 1, intr.height - 1]), -1
-    )
-    if occlusion:
-        visible &= np.sum(n_cam * P_true, axis=-1) < 0  # the face looks toward the camera
-        C = np.einsum("itab,ib->tia", Rl, centres) + tl.transpose(1, 0, 2)
-        H = np.einsum("itab,ibc->tiac", Rl, half)
-        visible &= ~_occluded(P_true, C, H, own)
     e = rng.normal(size=(T, len(labels), 1))
     P = P_true * (1.0 + depth_sigma_rel * e)
     P[..., :2] += rng.normal(size=(T, len(labels), 2)) * pixel_sigma * P[..., 2:3] / intr.fx
     P = np.where(visible[..., None], P, np.nan)
     keep = visible.sum(0) >= min_seen_frames
     P, visible, labels = P[:, keep], visible[:, keep], labels[keep]
+    X, normals, own = X[keep], normals[keep], own[keep]
     # ground truth relative to frame 0: G_i(k) G_i(0)⁻¹
     R = np.einsum("itab,icb->itac", Rl, Rl[:, 0])
     t = tl - np.einsum("itab,ib->ita", R, tl[:, 0])
@@ -177,5 +189,53 @@ def chain_tracks(
         points.append(tl[i, 0])
     return ChainTracks(
         P, visible, labels, U, q, config.dt_s, R, t, np.array(axes), np.array(points),
-        tuple(config.joint_types),
+        tuple(config.joint_types), X, normals, own,
     )  # fmt: skip
+
+
+def _observe(config, Rl, tl, X, normals, labels, own, occlusion):
+    """Link poses Rl (n+1, T, 3, 3), tl (n+1, T, 3) (camera frame) and points X, normals (N, 3)
+    in their link frames -> true camera-frame points (T, N, 3), visibility (T, N) (module
+    docstring: image bounds, back faces, boxes in the way)."""
+    P_true = np.einsum("ntab,nb->tna", Rl[labels], X) + tl[labels].transpose(1, 0, 2)
+    n_cam = np.einsum("ntab,nb->tna", Rl[labels], normals)
+    intr = config.intrinsics()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = P_true[..., :2] / P_true[..., 2:3] * [intr.fx, intr.fy] + [intr.cx, intr.cy]
+    visible = (P_true[..., 2] > 0) & np.all(
+        (uv >= 0) & (uv <= [intr.width - 1, intr.height - 1]), -1
+    )
+    if occlusion:
+        centres, half = _boxes(config)
+        visible &= np.sum(n_cam * P_true, axis=-1) < 0  # the face looks toward the camera
+        C = np.einsum("itab,ib->tia", Rl, centres) + tl.transpose(1, 0, 2)
+        H = np.einsum("itab,ibc->tiac", Rl, half)
+        visible &= ~_occluded(P_true, C, H, own)
+    return P_true, visible
+
+
+def observe_keypoints(
+    config: ChainConfig,
+    link_poses,
+    keypoints: ChainKeypoints,
+    rng: np.random.Generator | None = None,
+    *,
+    depth_sigma_rel: float = 0.01,
+    pixel_sigma: float = 0.5,
+    occlusion: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One observation of ``keypoints`` with the links at ``link_poses`` ([T_cam_Li], i = 0..n,
+    e.g. ``ChainWorld.link_poses()``), through the noise model of ``chain_tracks`` (no noise
+    when ``rng`` is None) -> P (N, 3) metres, camera frame (NaN where hidden), visible (N,)."""
+    Rl = np.array([as_numpy(T)[0] for T in link_poses])[:, None]
+    tl = np.array([as_numpy(T)[1] for T in link_poses])[:, None]
+    kp = keypoints
+    P, visible = _observe(
+        config, Rl, tl, kp.points_link, kp.normals_link, kp.labels, kp.box_of, occlusion
+    )
+    P, visible = P[0], visible[0]
+    if rng is not None:
+        N, fx = len(kp.labels), config.intrinsics().fx
+        P = P * (1.0 + depth_sigma_rel * rng.normal(size=(N, 1)))
+        P[:, :2] += rng.normal(size=(N, 2)) * pixel_sigma * P[:, 2:3] / fx
+    return np.where(visible[:, None], P, np.nan), visible

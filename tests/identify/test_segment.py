@@ -71,3 +71,22 @@ def test_too_small_rigid_group_is_an_error():
     idx = np.concatenate([keep, two])
     with pytest.raises(ValueError, match="cannot support a group"):
         segment_rigid_groups(c.P[:, idx], c.visible[:, idx])
+
+
+def test_small_leftover_cluster_joins_the_group_that_explains_it():
+    # two keypoints of link 1 that jump together (5 cm, the same way) in 30 % of the frames:
+    # rigid with each other, explained by link 1 in a majority of their frames but not in the
+    # reassignment's 70 %; they used to raise "cannot support a group"
+    c = make_chain(
+        np.random.default_rng(0), num_links=2, outlier_rate=0.0, short_track_fraction=0.0
+    )
+    P = c.P.copy()
+    two = np.flatnonzero(c.labels == 1)[:2]
+    rng = np.random.default_rng(1)
+    jump = rng.uniform(size=P.shape[0]) < 0.3
+    jump[0] = False
+    P[np.ix_(jump, two)] += np.array([0.05, -0.03, 0.02])
+    seg = segment_rigid_groups(P, c.visible)
+    group = np.bincount(seg.labels[c.labels == 1][2:][seg.labels[c.labels == 1][2:] >= 0])
+    assert seg.labels[two[0]] == seg.labels[two[1]] == int(np.argmax(group))
+    assert adjusted_rand_index(c.labels, seg.labels) > 0.9
