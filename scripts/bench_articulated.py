@@ -25,33 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from kpservo.identify.articulated import ArticulatedConfig, identify_articulated
-from kpservo.identify.metrics import axis_angle_error_deg, line_distance
-from kpservo.identify.segment import SegmentConfig, adjusted_rand_index
+from kpservo.identify.metrics import match_groups, score_structure, structure_ok
+from kpservo.identify.segment import SegmentConfig
 from kpservo.identify.sturm import SturmConfig, learn_kinematic_tree
 from kpservo.sim.chain import arm_rpr, arm_rrr, random_chain
 from kpservo.sim.chain_tracks import chain_tracks
 
 DEPTH_SIGMA_REL = 0.01
-
-
-def _group_map(labels_true, labels_found, node_group):
-    """-> node -> true link (majority), or None when a node has no members (the camera)."""
-    out = []
-    for g in node_group:
-        m = labels_found == g
-        out.append(None if g < 0 or not m.any() else int(np.bincount(labels_true[m]).argmax()))
-    return out
-
-
-def _structure(edges, node_link, n, types_true):
-    """edges [(parent, child, type)] over nodes; -> (groups ok, tree ok, types ok)."""
-    groups_ok = sorted(x for x in node_link if x is not None) == list(range(n + 1)) and (
-        node_link[0] == 0 and len(node_link) == n + 1
-    )
-    mapped = {(node_link[p], node_link[c]) for p, c, _ in edges}
-    tree_ok = groups_ok and mapped == {(i - 1, i) for i in range(1, n + 1)}
-    types_ok = tree_ok and all(types_true[node_link[c] - 1] == k for _, c, k in edges)
-    return bool(groups_ok), bool(tree_ok), bool(types_ok)
 
 
 def run_case(config, seed: int, sturm: bool = True) -> dict:
@@ -65,46 +45,29 @@ def run_case(config, seed: int, sturm: bool = True) -> dict:
         return {"name": config.name, "seed": seed, "error": str(e), "exact": False}
     wall = time.perf_counter() - t0
     seg = model.segmentation
-    node_link = _group_map(tr.labels, seg.labels, model.node_group)
-    edges = [(j.parent, j.child, j.joint_type) for j in model.joints]
-    g_ok, t_ok, k_ok = _structure(edges, node_link, n, tr.joint_types)
-    axis_err, line_mm = [], []
-    for j in model.joints:
-        p, c = node_link[j.parent], node_link[j.child]
-        if p is None or c is None or c != p + 1 or j.joint_type != tr.joint_types[c - 1]:
-            continue
-        axis_err.append(axis_angle_error_deg(j.axis_cam, tr.axes_cam[c - 1]))
-        if j.joint_type == "revolute":
-            a = tr.axes_cam[c - 1]
-            line_mm.append(1e3 * line_distance(j.point_cam, j.axis_cam, tr.points_cam[c - 1], a))
-    m_err = None
-    if k_ok and model.q.shape[1] == n:
-        rows = [node_link[model.joints[i].child] - 1 for i in model.q_joint]
-        M = np.zeros((n, n))
-        M[rows] = model.M
-        m_err = float(np.max(np.abs(np.abs(M) - np.eye(n))))
+    st = score_structure(model, tr)
     t1 = time.perf_counter()
     sturm_exact = False
     if sturm and seg.num_groups >= 2:
         sturm_cfg = SturmConfig(sigma_pos_m=0.01, sigma_rot_rad=0.05)
         tree = learn_kinematic_tree(seg.R, seg.t, seg.pose_ok, root=0, config=sturm_cfg)
-        s_link = _group_map(tr.labels, seg.labels, np.arange(seg.num_groups))
+        s_link = match_groups(tr.labels, seg.labels, np.arange(seg.num_groups))
         s_edges = [(e.parent, e.child, e.joint_type) for e in tree.edges]
-        sturm_exact = _structure(s_edges, s_link, n, tr.joint_types)[2]
+        sturm_exact = structure_ok(s_edges, s_link, n, tr.joint_types)[2]
     return {
         "name": config.name,
         "seed": seed,
         "num_joints": n,
         "joint_types": list(tr.joint_types),
-        "found_types": [k for _, _, k in edges],
-        "num_groups": int(seg.num_groups),
-        "groups_ok": g_ok,
-        "tree_ok": t_ok,
-        "exact": k_ok,
-        "ari": adjusted_rand_index(tr.labels, seg.labels),
-        "axis_err_deg": axis_err,
-        "line_dist_mm": line_mm,
-        "M_max_abs_err": m_err,
+        "found_types": st["found_types"],
+        "num_groups": st["num_groups"],
+        "groups_ok": st["groups_ok"],
+        "tree_ok": st["tree_ok"],
+        "exact": st["exact"],
+        "ari": st["ari"],
+        "axis_err_deg": [e for e in st["axis_angle_error_deg"] if e is not None],
+        "line_dist_mm": [1e3 * d for d in st["axis_line_distance_m"] if d is not None],
+        "M_max_abs_err": st["M_max_abs_err"],
         "sturm_exact": bool(sturm_exact),
         "visible_fraction": float(tr.visible.mean()),
         "wall_s": wall,

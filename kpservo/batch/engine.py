@@ -159,9 +159,10 @@ class Engine:
         """Identification then servo for B worlds -> {metric: (B,)}.
 
         Each world's key is split in two (identification, servo), as ``WorldKernels.run``
-        does. Two programs (``identify`` and ``servo``), compiled side by side on their first
-        call for a given batch shape (``compile_run``): XLA compiles one program on mostly one
-        thread, and the two take comparable times. Units: metres, degrees.
+        does. Two programs (``identify`` and ``servo``), compiled on their first call for a
+        given batch shape (``compile_run``; on an accelerator side by side in two threads: XLA
+        compiles one program on mostly one thread, and the two take comparable times). Units:
+        metres, degrees.
         """
         keys, params = self._prepare(keys, params)
         k_ident, k_servo = self._split_keys(keys)
@@ -182,14 +183,22 @@ class Engine:
             self._compiled[sig] = self.compile_run(k_ident, k_servo, params)
         return self._compiled[sig]
 
-    def compile_run(self, k_ident, k_servo, params):
+    def compile_run(self, k_ident, k_servo, params, parallel: bool | None = None):
         """Lower and compile ``identify`` and ``servo`` for these (abstract or concrete)
-        inputs, the two compiles in two threads -> (identify, servo) compiled callables."""
+        inputs -> (identify, servo) compiled callables. ``parallel`` (default: on an
+        accelerator, not on the CPU) compiles the two in two threads; on the CPU the compiles
+        compete with the program's own threads and sequential was faster (118 s against 182 s
+        for the small ablation on 2 cores)."""
         from concurrent.futures import ThreadPoolExecutor
 
         ident_jit = self._batched("identify", self.kernels.identify, 2)
         servo_jit = self._servo_jit()
         ident_shape = jax.eval_shape(ident_jit, k_ident, params)
+        if parallel is None:
+            parallel = self.devices[0].platform != "cpu"
+        if not parallel:
+            return (ident_jit.lower(k_ident, params).compile(),
+                    servo_jit.lower(k_servo, ident_shape, params).compile())  # fmt: skip
         with ThreadPoolExecutor(2) as pool:
             a = pool.submit(lambda: ident_jit.lower(k_ident, params).compile())
             b = pool.submit(lambda: servo_jit.lower(k_servo, ident_shape, params).compile())

@@ -90,6 +90,10 @@ class ArticulatedConfig:
             keypoints (``jointfit``).
         split: try to split every moving group in two (``split``; kept where the halves move
             relative to each other).
+        min_command_t: a command whose effect on every joint coordinate has a t-statistic
+            (|M_ij| / its standard error) under this is one whose motion nothing in view shows
+            (a link that never shows, a dead actuator): ValueError, since such a joint cannot
+            be servoed. None: no check.
     """
 
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
@@ -101,12 +105,15 @@ class ArticulatedConfig:
     min_common_frames: int = 10
     joint_fit: bool = True
     split: bool = True
+    min_command_t: float | None = 5.0
 
     def __post_init__(self) -> None:
         if not self.dt_s > 0:
             raise ValueError(f"ArticulatedConfig.dt_s={self.dt_s!r}: must be > 0")
         if self.min_common_frames < 3:
             raise ValueError(f"min_common_frames={self.min_common_frames!r}: must be >= 3")
+        if self.min_command_t is not None and not self.min_command_t > 0:
+            raise ValueError(f"min_command_t={self.min_command_t!r}: must be > 0 or None")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -374,9 +381,34 @@ def identify_articulated(
         jnp.asarray(np.where(q_valid[:, None], q, 0.0)), jnp.asarray(U), cfg.dt_s,
         valid=jnp.asarray(step_ok),
     )  # fmt: skip
-    return ArticulatedModel(
-        seg, node_group, joints, dof, res, q, q_joint, q_valid, np.asarray(fit.M, float), fit
-    )
+    M = np.asarray(fit.M, float)
+    if cfg.min_command_t is not None:
+        t_stat = command_t_statistics(q, step_ok, U, M, cfg.dt_s)
+        unseen = np.flatnonzero(np.max(t_stat, axis=0) < cfg.min_command_t)
+        if unseen.size:
+            raise ValueError(
+                f"commands {unseen.tolist()} move nothing in view (largest t-statistic of "
+                f"their effect on the {q.shape[1]} identified joint coordinates "
+                f"{np.round(np.max(t_stat, axis=0)[unseen], 2).tolist()} < min_command_t="
+                f"{cfg.min_command_t}): a link that never shows, or an actuator that does "
+                "nothing; its joint cannot be identified or servoed"
+            )
+    return ArticulatedModel(seg, node_group, joints, dof, res, q, q_joint, q_valid, M, fit)
+
+
+def command_t_statistics(q, step_ok, U, M, dt_s: float) -> np.ndarray:
+    """t-statistics (n_q, m) of the fitted map's entries on the steps ``step_ok`` (T−1,):
+    |M_ij| over its ordinary least-squares standard error, from the residual of
+    (q_{k+1} − q_k)/dt − M u_k per coordinate. Large for a command that moves coordinate i;
+    about |N(0, 1)| for one that does not."""
+    dq = (q[1:] - q[:-1])[step_ok] / dt_s
+    Uo = np.asarray(U, float)[step_ok]
+    res = dq - Uo @ M.T
+    dof = max(len(dq) - U.shape[1], 1)
+    sigma = np.sqrt(np.sum(res * res, axis=0) / dof)  # (n_q,)
+    gram_inv_diag = np.diag(np.linalg.pinv(Uo.T @ Uo))  # (m,)
+    se = sigma[:, None] * np.sqrt(np.maximum(gram_inv_diag, 0.0))[None, :]
+    return np.abs(M) / np.maximum(se, 1e-300)
 
 
 def _split_groups(P, visible, U, seg: Segmentation, cfg: ArticulatedConfig, max_splits=4):

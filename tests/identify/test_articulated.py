@@ -166,3 +166,31 @@ def test_chain_tracks_follow_the_kinematics():
     assert 0.3 < tr.visible.mean() < 1.0  # self-occlusion hides some, not all
     assert np.all(tr.visible.sum(0) >= 10)
     np.testing.assert_allclose(np.linalg.norm(tr.axes_cam, axis=1), 1.0)
+
+
+def test_command_t_statistics_tell_a_dead_command():
+    from kpservo.identify.articulated import command_t_statistics
+
+    rng = np.random.default_rng(5)
+    T, dt = 200, 0.1
+    U = rng.normal(size=(T - 1, 3))
+    M = np.array([[1.0, 0.3, 0.0], [0.0, -0.8, 0.0]])  # command 2 moves nothing
+    q = np.concatenate([np.zeros((1, 2)), np.cumsum(U @ M.T * dt, axis=0)])
+    q += 0.002 * rng.normal(size=q.shape)  # measurement noise: q̇ noise ≈ 0.03 per second
+    ok = np.ones(T - 1, bool)
+    M_fit = np.linalg.lstsq(U, (q[1:] - q[:-1]) / dt, rcond=None)[0].T
+    t = command_t_statistics(q, ok, U, M_fit, dt)
+    assert t.shape == (2, 3)
+    assert t[0, 0] > 50 and t[1, 1] > 50 and t[0, 1] > 20  # real effects
+    assert np.max(t[:, 2]) < 4  # |N(0, 1)|-sized
+
+
+@pytest.mark.slow  # one identification of the two-joint chain
+def test_a_command_whose_motion_nothing_shows_is_an_error():
+    # a third command that drives nothing in view (a link that never shows, a dead actuator)
+    P, vis, _, U, _ = _two_joint_chain()
+    extra = np.random.default_rng(9).normal(size=(len(U), 1))
+    with pytest.raises(ValueError, match=r"commands \[2\] move nothing in view"):
+        identify_articulated(P, vis, np.column_stack([U, extra]), _config())
+    with pytest.raises(ValueError, match="min_command_t"):
+        ArticulatedConfig(min_command_t=0.0)
