@@ -34,11 +34,12 @@ Method:
    points under the depth-noise model, on the parent's motion as fitted along the tree), which
    keeps the sign of the axis.
 5. q stacked over the joints (every active coordinate of each edge; one per revolute/prismatic
-   joint) and M of q̇ = M u by least squares over all joints (``inputmap.fit_input_map_report``;
-   the commands need not map one-to-one onto joints).
+   joint) and M of q̇ = M u over all joints, Huber-robust least squares
+   (``inputmap.fit_input_map_report``; the commands need not map one-to-one onto joints).
 
 Errors (ValueError): wrong shapes; fewer keypoints than a group needs; nothing moves (from the
-segmentation, or every pair of groups found rigid).
+segmentation, or every pair of groups found rigid); a command whose motion nothing in view
+shows (``min_command_t``).
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ class ArticulatedConfig:
             keypoints (``jointfit``).
         split: try to split every moving group in two (``split``; kept where the halves move
             relative to each other).
+        robust_fit: fit M with the Huber loss (``inputmap``'s IRLS): one bad pose puts two
+            outliers tens of times the noise into q̇ (arm_rrr seed 3's last joint: a 0.40
+            coupling to the first command in M by least squares, 0.011 with the Huber loss).
         min_command_t: a command whose effect on every joint coordinate has a t-statistic
             (|M_ij| / its standard error) under this is one whose motion nothing in view shows
             (a link that never shows, a dead actuator): ValueError, since such a joint cannot
@@ -105,6 +109,7 @@ class ArticulatedConfig:
     min_common_frames: int = 10
     joint_fit: bool = True
     split: bool = True
+    robust_fit: bool = True
     min_command_t: float | None = 5.0
 
     def __post_init__(self) -> None:
@@ -379,7 +384,7 @@ def identify_articulated(
     step_ok = q_valid[1:] & q_valid[:-1]
     fit = fit_input_map_report(
         jnp.asarray(np.where(q_valid[:, None], q, 0.0)), jnp.asarray(U), cfg.dt_s,
-        valid=jnp.asarray(step_ok),
+        valid=jnp.asarray(step_ok), robust=cfg.robust_fit,
     )  # fmt: skip
     M = np.asarray(fit.M, float)
     if cfg.min_command_t is not None:
@@ -398,14 +403,15 @@ def identify_articulated(
 
 def command_t_statistics(q, step_ok, U, M, dt_s: float) -> np.ndarray:
     """t-statistics (n_q, m) of the fitted map's entries on the steps ``step_ok`` (T−1,):
-    |M_ij| over its ordinary least-squares standard error, from the residual of
-    (q_{k+1} − q_k)/dt − M u_k per coordinate. Large for a command that moves coordinate i;
-    about |N(0, 1)| for one that does not."""
+    |M_ij| over its least-squares standard error, with the residual of
+    (q_{k+1} − q_k)/dt − M u_k per coordinate scaled robustly (1.4826 × its median absolute
+    deviation: one bad pose makes two steps' residuals tens of times the rest, which an RMS
+    would take for noise — arm_rrr seed 3's last joint: RMS 2.3 rad/s, MAD scale 0.45). Large
+    for a command that moves coordinate i; about |N(0, 1)| for one that does not."""
     dq = (q[1:] - q[:-1])[step_ok] / dt_s
     Uo = np.asarray(U, float)[step_ok]
     res = dq - Uo @ M.T
-    dof = max(len(dq) - U.shape[1], 1)
-    sigma = np.sqrt(np.sum(res * res, axis=0) / dof)  # (n_q,)
+    sigma = 1.4826 * np.median(np.abs(res - np.median(res, axis=0)), axis=0)  # (n_q,)
     gram_inv_diag = np.diag(np.linalg.pinv(Uo.T @ Uo))  # (m,)
     se = sigma[:, None] * np.sqrt(np.maximum(gram_inv_diag, 0.0))[None, :]
     return np.abs(M) / np.maximum(se, 1e-300)
