@@ -9,4 +9,15 @@ import os as _os
 # before anything imports mujoco; a user's own MUJOCO_GL wins.
 _os.environ.setdefault("MUJOCO_GL", "egl")
 
+# XLA:CPU's legacy loop emitters instead of its fusion emitters, unless the user's XLA_FLAGS
+# names the option: on this project's CPU programs the fusion emitters run elementwise graphs
+# of small-matrix arithmetic several times slower (RANSAC's 3-point fits: 23 -> 2.6 ms for 120
+# frames x 128 hypotheses; the engine's step at B = 1: 870 -> 1,860 steps/s; identification
+# of a three-link chain: 5.3 -> 3.2 s; docs/architecture.md, "XLA:CPU flags"). Read when the
+# first backend starts, so it must be set before any JAX computation; CPU only (GPU untouched).
+if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (
+        _os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+    ).strip()
+
 __version__ = "0.1.0"

@@ -49,7 +49,7 @@ def _exp(w: np.ndarray) -> np.ndarray:
 
 
 def _weights(r, Lam, use, huber, gate):
-    m = np.sqrt(np.maximum(np.einsum("...i,...ij,...j->...", r, Lam, r), 0.0))
+    m = np.sqrt(np.maximum(np.sum(r * (Lam @ r[..., None])[..., 0], axis=-1), 0.0))
     w = np.where(m <= huber, 1.0, huber / np.maximum(m, 1e-12))
     return np.where(use & (m < gate), w, 0.0)
 
@@ -75,17 +75,20 @@ def refine_group(
     P = np.where(use[..., None], np.nan_to_num(P), 0.0)
     R, t, X = R.astype(float).copy(), t.astype(float).copy(), np.nan_to_num(X).astype(float)
     Lam = information(P, sigma_rel, sigma_lat)  # (T, N, 3, 3)
+    T = P.shape[0]
     ok = use.sum(1) >= 3
     for _ in range(iterations):
         # poses, one Gauss–Newton step per frame (two when far from the optimum)
         for _ in range(2):
-            Y = np.einsum("kab,nb->kna", R, X)
+            # batched products as matmuls (numpy's three-operand einsum loops in C per entry)
+            Y = X[None] @ R.transpose(0, 2, 1)
             r = P - Y - t[:, None]
             w = _weights(r, Lam, use, huber, gate)
             J = np.concatenate([-_skew(Y), np.broadcast_to(np.eye(3), Y.shape + (3,))], -1)
             WL = w[..., None, None] * Lam
-            H = np.einsum("knai,knab,knbj->kij", J, WL, J)
-            g = np.einsum("knai,knab,knb->ki", J, WL, r)
+            Jr = J.reshape(T, -1, 6)  # (T, 3N, 6)
+            H = Jr.transpose(0, 2, 1) @ (WL @ J).reshape(T, -1, 6)
+            g = (Jr.transpose(0, 2, 1) @ (WL @ r[..., None]).reshape(T, -1, 1))[..., 0]
             good = ok & (np.sum(w > 0, axis=1) >= 3)
             H = np.where(good[:, None, None], H, np.eye(6))
             d = np.linalg.solve(H + 1e-9 * np.eye(6), np.where(good[:, None], g, 0.0)[..., None])
@@ -94,10 +97,12 @@ def refine_group(
             R = dR @ R
             t = t + d[:, 3:]
         # points: information-weighted means of the back-mapped observations
-        r = P - np.einsum("kab,nb->kna", R, X) - t[:, None]
+        r = P - X[None] @ R.transpose(0, 2, 1) - t[:, None]
         w = _weights(r, Lam, use, huber, gate) * ok[:, None]
-        A = np.einsum("kba,knbc,kcd->knad", R, w[..., None, None] * Lam, R)  # RᵀΛR
-        b = np.einsum("kba,knbc,knc->kna", R, w[..., None, None] * Lam, P - t[:, None])
+        Rt = R.transpose(0, 2, 1)[:, None]  # (T, 1, 3, 3)
+        RtWL = Rt @ (w[..., None, None] * Lam)
+        A = RtWL @ R[:, None]  # RᵀΛR
+        b = (RtWL @ (P - t[:, None])[..., None])[..., 0]
         As, bs = A.sum(0), b.sum(0)
         has = np.sum(w > 0, axis=0) >= 2
         As = np.where(has[:, None, None], As, np.eye(3))

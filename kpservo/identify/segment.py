@@ -72,6 +72,12 @@ class SegmentConfig:
         accept_fraction: share of a keypoint's frames that a motion must fit.
         merge_fraction: two groups merge when each explains this share of the other's members.
         num_hypotheses: RANSAC minimal samples per frame.
+        min_pose_inliers: a group's pose in a frame needs this many inliers (the paper's 6;
+            a group with fewer members needs all of them, and never fewer than 3): any three
+            keypoints that move rigidly together fit a pose, so with 3 the pose of a link
+            hidden but for three keypoints of its neighbour that its group wrongly holds is
+            the neighbour's motion (random chain 0: a 90° pose error in a frame where the
+            link showed 3 keypoints).
         max_rounds: fit–reassign rounds (steps 2–3 of the module docstring).
         seed: base of the RANSAC keys.
         refine: refine the final poses under the anisotropic noise model (``refine``).
@@ -89,6 +95,7 @@ class SegmentConfig:
     accept_fraction: float = 0.7
     merge_fraction: float = 0.8
     num_hypotheses: int = 128
+    min_pose_inliers: int = 6
     max_rounds: int = 6
     seed: int = 0
     refine: bool = True
@@ -96,6 +103,8 @@ class SegmentConfig:
     def __post_init__(self) -> None:
         if not self.depth_sigma_rel >= 0 or not self.lateral_sigma_m > 0:
             raise ValueError("depth_sigma_rel must be >= 0 and lateral_sigma_m > 0")
+        if self.min_pose_inliers < 3:
+            raise ValueError(f"min_pose_inliers must be >= 3, got {self.min_pose_inliers}")
         if self.min_group_size < 3:
             raise ValueError(
                 f"min_group_size must be >= 3 (a pose needs 3), got {self.min_group_size}"
@@ -132,13 +141,15 @@ class Segmentation:
 
 
 @functools.partial(jax.jit, static_argnames=("num_hypotheses",))
-def _fit_frames(keys, X, Q, valid, threshold, num_hypotheses):
-    """RANSAC-KU of reference X (N, 3) onto every frame Q (T, N, 3) with valid (T, N)."""
+def _fit_frames(keys, X, Q, valid, threshold, num_hypotheses, min_inliers=3):
+    """RANSAC-KU of reference X (N, 3) onto every frame Q (T, N, 3) with valid (T, N);
+    a frame with fewer than ``min_inliers`` (traced) inliers is not ok."""
 
     def one(key, q, v):
         return ransac_kabsch(
-            key, X, q, v, num_hypotheses=num_hypotheses, threshold=threshold, min_inliers=3
-        )
+            key, X, q, v, num_hypotheses=num_hypotheses, threshold=threshold,
+            min_inliers=min_inliers,
+        )  # fmt: skip
 
     return jax.vmap(one)(keys, Q, valid)
 
@@ -163,14 +174,12 @@ def _check_inputs(P, visible) -> tuple[np.ndarray, np.ndarray]:
 
 def _back_map(R, t, P):
     """R (T, 3, 3), t (T, 3), P (T, N, 3) -> (T, N, 3): R_kᵀ (p_k − t_k)."""
-    return np.einsum("kba,knb->kna", R, P - t[:, None, :])
+    return (P - t[:, None, :]) @ R
 
 
 def _forward(R, t, X):
     """X (..., N, 3) frame-0 points -> (T, N, 3): R_k X + t_k (X per frame or shared)."""
-    return (
-        np.einsum("kab,knb->kna", R, np.broadcast_to(X, (R.shape[0],) + X.shape[-2:])) + t[:, None]
-    )
+    return X @ R.transpose(0, 2, 1) + t[:, None]
 
 
 def _mahalanobis_sq(r, p, sigma_rel, sigma_lat):
@@ -207,19 +216,22 @@ class _Fitter:
         res = _fit_frames(
             keys, jnp.asarray(np.nan_to_num(X), jnp.float32), jnp.asarray(self.Pz, jnp.float32),
             jnp.asarray(valid), self.threshold, num_hypotheses=cfg.num_hypotheses,
+            min_inliers=max(3, min(cfg.min_pose_inliers, int(np.count_nonzero(members)))),
         )  # fmt: skip
         R = np.asarray(res.pose.R, np.float64)
         t = np.asarray(res.pose.t, np.float64)
         return R, t, np.asarray(res.ok)
 
-    def fit_group(self, members: np.ndarray):
-        """-> (R (T, 3, 3), t (T, 3), ok (T,), X (N, 3)) with frame 0 the identity."""
+    def fit_group(self, members: np.ndarray, passes: int = 1):
+        """-> (R (T, 3, 3), t (T, 3), ok (T,), X (N, 3)) with frame 0 the identity; ``passes``
+        RANSAC rounds against frame-0 points re-estimated from the previous round's poses
+        before the final round (0: the final round on frame 0's own observations)."""
         X = np.where(self.vis[0][:, None], self.P[0], np.nan)
         if np.sum(members & np.isfinite(X[:, 0])) < 3:
             # fewer than 3 members seen in frame 0: start from the frame that sees most
             k0 = int(np.argmax(np.sum(self.vis & members[None], axis=1)))
             X = np.where(self.vis[k0][:, None], self.P[k0], np.nan)
-        for _ in range(1):
+        for _ in range(passes):
             R, t, ok = self.poses(members, X)
             Y = np.where(ok[:, None, None], _back_map(R, t, self.P), np.nan)
             X = np.nanmedian(np.where(members[None, :, None], Y, np.nan), axis=0)
@@ -417,19 +429,21 @@ def regroup(
     return _finish(P, vis, cfg, fitter, groups, f_id, count)
 
 
-def fit_members(P: np.ndarray, visible: np.ndarray, members: np.ndarray, cfg: SegmentConfig):
+def fit_members(
+    P: np.ndarray, visible: np.ndarray, members: np.ndarray, cfg: SegmentConfig, passes: int = 1
+):
     """One group's motion from its members (N,) bool, as ``segment_rigid_groups`` fits it at
     the end (RANSAC-KU, then ``refine``). -> (R (T, 3, 3), t (T, 3), ok (T,), X (N, 3), σ_l:
-    the lateral noise measured on the members)."""
+    the lateral noise measured on the members). ``passes``: ``_Fitter.fit_group``'s."""
     P, vis = _check_inputs(P, visible)
-    return _fit_refined(_Fitter(P, vis, cfg), members)
+    return _fit_refined(_Fitter(P, vis, cfg), members, passes)
 
 
-def _fit_refined(fitter: _Fitter, m: np.ndarray):
+def _fit_refined(fitter: _Fitter, m: np.ndarray, passes: int = 1):
     """-> (R, t, ok, X, σ_l) of the group m: RANSAC-KU fits, refined (``refine``) when
     ``cfg.refine``; X the refined frame-0 points of the members."""
     cfg, P, vis = fitter.cfg, fitter.P, fitter.vis
-    Rg, tg, okg, Xg = fitter.fit_group(m)
+    Rg, tg, okg, Xg = fitter.fit_group(m, passes)
     sigma_lat = fitter.lateral_sigma(Rg, tg, okg, m, Xg)
     if cfg.refine and okg[0]:
         use = vis & okg[:, None] & m[None] & np.isfinite(Xg[:, 0])[None]

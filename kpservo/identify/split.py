@@ -44,11 +44,11 @@ def _two_means(F: np.ndarray, iterations: int = 20) -> np.ndarray:
 
 def _cost(P, vis, R, t, ok, members, cfg):
     """Mean truncated Mahalanobis cost of every keypoint under one motion (N,)."""
-    Y = np.einsum("kba,knb->kna", R, np.nan_to_num(P) - t[:, None])
+    Y = (np.nan_to_num(P) - t[:, None]) @ R
     use = vis & ok[:, None]
     with np.errstate(all="ignore"):
         X = np.nanmedian(np.where(use[..., None], Y, np.nan), axis=0)
-    r = np.nan_to_num(P) - (np.einsum("kab,nb->kna", R, np.nan_to_num(X)) + t[:, None])
+    r = np.nan_to_num(P) - (np.nan_to_num(X)[None] @ R.transpose(0, 2, 1) + t[:, None])
     w = _whiten(r, np.nan_to_num(P), cfg.depth_sigma_rel, cfg.lateral_sigma_m)
     m2 = np.minimum(np.sum(w * w, -1), cfg.fit_gate**2)
     return np.sum(np.where(use, m2, 0.0), 0) / np.maximum(use.sum(0), 1)
@@ -95,7 +95,7 @@ def _two_motions(P, visible, vis, m, a, b, cfg, rounds: int = 5):
     for _ in range(rounds):
         if a.sum() < need or b.sum() < need:
             return None
-        fits = [segment.fit_members(P, visible, x, cfg) for x in (a, b)]
+        fits = [segment.fit_members(P, visible, x, cfg, passes=0) for x in (a, b)]
         ca, cb = (_cost(P, vis, f[0], f[1], f[2], m, cfg) for f in fits)
         a2 = m & (ca <= cb)
         b2 = m & ~a2
@@ -106,5 +106,5 @@ def _two_motions(P, visible, vis, m, a, b, cfg, rounds: int = 5):
     else:
         if a.sum() < need or b.sum() < need:
             return None
-        fits = [segment.fit_members(P, visible, x, cfg) for x in (a, b)]
+        fits = [segment.fit_members(P, visible, x, cfg, passes=0) for x in (a, b)]
     return cost, a, b, fits[0], fits[1]

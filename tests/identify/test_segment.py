@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from kpservo.identify.chains import make_chain
-from kpservo.identify.segment import SegmentConfig, adjusted_rand_index, segment_rigid_groups
+from kpservo.identify.segment import (
+    SegmentConfig,
+    adjusted_rand_index,
+    fit_members,
+    segment_rigid_groups,
+)
 
 
 def test_adjusted_rand_index_reference_values():
@@ -59,6 +64,43 @@ def test_bad_shapes_are_errors():
         segment_rigid_groups(np.ones((10, 2, 3)), np.ones((10, 2), bool))
     with pytest.raises(ValueError, match="min_group_size"):
         SegmentConfig(min_group_size=2)
+    with pytest.raises(ValueError, match="min_pose_inliers"):
+        SegmentConfig(min_pose_inliers=2)
+
+
+def test_pose_needs_min_pose_inliers():
+    # one link's members hidden but for 4 in some frames: with min_pose_inliers=6 those frames
+    # have no pose; with 3 they keep one (4 points at 2 % depth noise: degrees off)
+    c = make_chain(np.random.default_rng(0), num_links=1, outlier_rate=0.0, dropout_rate=0.0,
+                   short_track_fraction=0.0)  # fmt: skip
+    link = c.labels == 1
+    vis = c.visible.copy()
+    hide = np.flatnonzero(link)[4:]
+    few = np.arange(40, 50)
+    vis[np.ix_(few, hide)] = False
+    out = {}
+    for k in (3, 6):
+        cfg = SegmentConfig(depth_sigma_rel=0.02, min_pose_inliers=k)
+        R, t, ok, X, _ = fit_members(c.P, vis, link, cfg)
+        out[k] = ok
+        if k == 3:
+            assert ok[few].all()
+    assert not out[6][few].any() and out[6][:40].all()
+
+
+def test_fit_members_single_round_matches_two_rounds():
+    # passes=0 (the split's fits) and passes=1 (the segmentation's) give the same motion of a
+    # clean link, within the noise
+    c = make_chain(np.random.default_rng(3), num_links=1, outlier_rate=0.0)
+    link = c.labels == 1
+    cfg = SegmentConfig(depth_sigma_rel=0.02)
+    fits = [fit_members(c.P, c.visible, link, cfg, passes=p) for p in (0, 1)]
+    ok = fits[0][2] & fits[1][2]
+    assert ok.mean() > 0.9
+    rot = [np.einsum("kab,kab->k", f[0][ok], c.R[1][ok]) for f in fits]  # trace(RᵀR_true)
+    for r in rot:
+        ang = np.degrees(np.arccos(np.clip((r - 1) / 2, -1, 1)))
+        assert np.median(ang) < 1.0, np.median(ang)
 
 
 def test_too_small_rigid_group_is_an_error():
