@@ -8,9 +8,10 @@ Method:
 1. ``segment.segment_rigid_groups`` splits the keypoints into rigid groups (the static
    background one of them) and gives each group's pose G_g(k) = (R, t) relative to frame 0
    (RANSAC-KU per group per frame, refined under the anisotropic depth noise: ``refine``;
-   p_k = R p_0 + t). A moving group that holds two bodies (two links whose relative motion is
-   too small for the pairwise test, keypoint by keypoint) is split in two (``split``) where
-   the halves' relative motion has a dimension by the test of step 2.
+   p_k = R p_0 + t). A group that holds two bodies (two links whose relative motion is too
+   small for the pairwise test, keypoint by keypoint; the static group too: a link sliding
+   along the camera rays by a few depth-noise σ passes as background) is split in two
+   (``split``) where the halves' relative motion has a dimension by the test of step 2.
 2. Every pair (a, b) gives the relative motion Δ_k = G_a(k)⁻¹ G_b(k): b's frame-0 points mapped
    into a's frame-0 coordinates, i.e. the camera frame at frame 0, so axes come out in the
    camera frame directly. ``configspace.discover_config_space`` (the paper's rule, pivot
@@ -89,8 +90,8 @@ class ArticulatedConfig:
         min_common_frames: pairs co-visible (both poses ok) in fewer frames are not compared.
         joint_fit: refit each revolute/prismatic joint over all frames at once on the child's
             keypoints (``jointfit``).
-        split: try to split every moving group in two (``split``; kept where the halves move
-            relative to each other).
+        split: try to split every group in two, the static one included (``split``; kept
+            where the halves move relative to each other).
         robust_fit: fit M with the Huber loss (``inputmap``'s IRLS): one bad pose puts two
             outliers tens of times the noise into q̇ (arm_rrr seed 3's last joint: a 0.40
             coupling to the first command in M by least squares, 0.011 with the Huber loss).
@@ -418,15 +419,17 @@ def command_t_statistics(q, step_ok, U, M, dt_s: float) -> np.ndarray:
 
 
 def _split_groups(P, visible, U, seg: Segmentation, cfg: ArticulatedConfig, max_splits=4):
-    """Moving groups that hold two bodies, split (``split.propose_split``) where the two
-    halves' relative motion has a dimension (the pair test of step 2, the commands' R² test
-    included); a half of one body moves rigidly with the other and is kept whole."""
+    """Groups that hold two bodies (the static one too: random chain 13's first link slides
+    along the rays by ~4 depth-noise σ and joined the background), split
+    (``split.propose_split``) where the two halves' relative motion has a dimension (the pair
+    test of step 2, the commands' R² test included); a half of one body moves rigidly with the
+    other and is kept whole."""
     tried: set = set()
     for _ in range(max_splits):
         sizes = np.bincount(seg.labels[seg.labels >= 0], minlength=seg.num_groups)
         for g in np.argsort(-sizes):
             key = tuple(np.flatnonzero(seg.labels == g))
-            if not seg.moving[g] or key in tried:
+            if key in tried:
                 continue
             tried.add(key)
             prop = propose_split(P, visible, seg, int(g), cfg.segment)

@@ -456,10 +456,32 @@ def _fit_refined(fitter: _Fitter, m: np.ndarray, passes: int = 1):
     return Rg, tg, okg, Xg, sigma_lat
 
 
+def _place_unposed(fitter: _Fitter, groups, fits):
+    """Groups with a pose in no frame (their members show too few inliers in frame 0, the
+    frame every pose is relative to, e.g. a face of a link turned away at the start) cannot
+    be placed: each one's members join the posed group whose motion explains a majority of
+    their frames (as ``_absorb_small``), else they stay unassigned. -> (groups, fits) of the
+    posed groups, refitted where they grew."""
+    posed = [i for i, f in enumerate(fits) if f[2].any()]
+    fracs = {i: fitter.score(*fits[i][:3], fits[i][4])[0] for i in posed}
+    groups, grown = list(groups), set()
+    for i in set(range(len(groups))) - set(posed):
+        m = groups[i]
+        share = {j: fracs[j][m].mean() for j in posed}
+        best = max(share, key=share.get)
+        if share[best] >= 0.5:
+            groups[best] = groups[best] | m
+            grown.add(best)
+    fits = [_fit_refined(fitter, groups[j]) if j in grown else fits[j] for j in posed]
+    return [groups[j] for j in posed], fits
+
+
 def _finish(P, vis, cfg, fitter, groups, f_id, count) -> Segmentation:
     """Final fits, the static test, the ordering and the nothing-moves error."""
     T, N = vis.shape
     fits = [_fit_refined(fitter, m) for m in groups]
+    if not all(f[2].any() for f in fits) and any(f[2].any() for f in fits):
+        groups, fits = _place_unposed(fitter, groups, fits)
     moving = np.array([np.mean(f_id[m] >= cfg.accept_fraction) < 0.5 for m in groups], bool)
     if not moving.any():
         raise ValueError(

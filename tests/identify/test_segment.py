@@ -132,3 +132,27 @@ def test_small_leftover_cluster_joins_the_group_that_explains_it():
     group = np.bincount(seg.labels[c.labels == 1][2:][seg.labels[c.labels == 1][2:] >= 0])
     assert seg.labels[two[0]] == seg.labels[two[1]] == int(np.argmax(group))
     assert adjusted_rand_index(c.labels, seg.labels) > 0.9
+
+
+def test_group_without_a_pose_joins_the_group_that_explains_it():
+    # a link's keypoints hidden in frame 0 (a face turned away at the start) cannot be posed
+    # relative to frame 0 on their own; they join the link's posed group, whose motion explains
+    # them, instead of standing as a group with no pose
+    from kpservo.identify.segment import _check_inputs, _fit_refined, _Fitter, _place_unposed
+
+    c = make_chain(np.random.default_rng(0), num_links=1, outlier_rate=0.0, dropout_rate=0.0,
+                   short_track_fraction=0.0)  # fmt: skip
+    link = np.flatnonzero(c.labels == 1)
+    late = np.zeros(c.labels.size, bool)
+    late[link[::3]] = True
+    vis = c.visible.copy()
+    vis[:5, late] = False
+    P, vis = _check_inputs(c.P, vis)
+    fitter = _Fitter(P, vis, SegmentConfig(depth_sigma_rel=0.02))
+    groups = [c.labels == 0, (c.labels == 1) & ~late, late]
+    fits = [_fit_refined(fitter, m) for m in groups]
+    assert fits[0][2].all() and fits[1][2].all() and not fits[2][2].any()
+    out, out_fits = _place_unposed(fitter, groups, fits)
+    assert len(out) == 2 and len(out_fits) == 2
+    assert np.array_equal(out[1], c.labels == 1) and np.array_equal(out[0], c.labels == 0)
+    assert out_fits[1][2].mean() > 0.9
