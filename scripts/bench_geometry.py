@@ -20,7 +20,6 @@ import argparse
 import functools
 import json
 import platform
-import time
 from pathlib import Path
 
 import jax
@@ -32,6 +31,7 @@ from kpservo.geometry import kabsch_umeyama, ransac_kabsch
 from kpservo.geometry.kabsch import METHODS
 from kpservo.geometry.ransac import residual_coefficients, residual_features
 from kpservo.geometry.refine import RayNoise, refine_pose_ray_aware
+from kpservo.timing import median_time
 
 try:
     import open3d as o3d
@@ -51,14 +51,7 @@ def _block(x):
 
 def timeit(fn, repeats: int, warmup: int = 2) -> float:
     """Median wall time of fn() in seconds after warm-up (fn must block)."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return median_time(fn, repeats, warmup)[0]
 
 
 def rot_err_deg(R_est, R_true) -> np.ndarray:

@@ -22,10 +22,7 @@ import argparse
 import json
 import os
 import platform
-import time
 from pathlib import Path
-
-import numpy as np
 
 from kpservo.identify.articulated import ArticulatedConfig, identify_articulated
 from kpservo.identify.metrics import score_structure
@@ -33,18 +30,9 @@ from kpservo.identify.segment import SegmentConfig, segment_rigid_groups
 from kpservo.identify.sturm import SturmConfig, learn_kinematic_tree
 from kpservo.sim.chain import arm_rrr
 from kpservo.sim.chain_tracks import chain_tracks
+from kpservo.timing import median_time
 
 DEPTH_SIGMA_REL = 0.01
-
-
-def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
-    fn()  # warm-up: compiles
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), times
 
 
 def main() -> None:
@@ -67,13 +55,13 @@ def main() -> None:
         seg = segment_rigid_groups(tr.P, tr.visible, seg_cfg)
         return learn_kinematic_tree(seg.R, seg.t, seg.pose_ok, root=0, config=sturm_cfg)
 
-    ours_s, ours_times = _median_time(
+    ours_s, ours_times = median_time(
         lambda: identify_articulated(tr.P, tr.visible, tr.U, cfg), args.repeats
     )
-    seg_s, seg_times = _median_time(
+    seg_s, seg_times = median_time(
         lambda: segment_rigid_groups(tr.P, tr.visible, seg_cfg), args.repeats
     )
-    base_s, base_times = _median_time(baseline, args.repeats)
+    base_s, base_times = median_time(baseline, args.repeats)
     st = score_structure(identify_articulated(tr.P, tr.visible, tr.U, cfg), tr)
     out = {
         "case": f"arm_rrr seed {args.seed}: {T} frames x {K} keypoints, 1 % depth noise, 0.5 px",

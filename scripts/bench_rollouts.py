@@ -51,6 +51,7 @@ import numpy as np  # noqa: E402
 
 from kpservo.batch import EngineConfig, make_engine, make_params  # noqa: E402
 from kpservo.batch.loop_baseline import bench_baseline  # noqa: E402
+from kpservo.timing import median_time  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -82,16 +83,6 @@ def machine() -> dict:
     }
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
 def peak_rates() -> dict:
     """(flop/s, byte/s): datasheet for known GPUs, else measured (matmul, copy) here."""
     kind = jax.devices()[0].device_kind
@@ -101,7 +92,7 @@ def peak_rates() -> dict:
     n = 2048 if jax.default_backend() != "cpu" else 1024
     a = jnp.ones((n, n), jnp.float32)
     mm = jax.jit(lambda a: a @ a)
-    t_mm = _median_time(lambda: mm(a).block_until_ready(), 5)
+    t_mm = median_time(lambda: mm(a).block_until_ready(), 5)[0]
     # In-place (donated) x*2 over 256 MiB: reads and writes every byte, no fresh pages.
     cp = jax.jit(lambda x: x * 2.0, donate_argnums=0)
     box = [jnp.ones((64 * 1024 * 1024,), jnp.float32)]
@@ -110,7 +101,7 @@ def peak_rates() -> dict:
         box[0] = cp(box[0])
         box[0].block_until_ready()
 
-    t_cp = _median_time(copy, 5)
+    t_cp = median_time(copy, 5)[0]
     return {
         "flops_per_s": 2 * n**3 / t_mm,
         "bytes_per_s": 2 * box[0].nbytes / t_cp,

@@ -33,15 +33,7 @@ import numpy as np  # noqa: E402
 
 from kpservo.sim.mjx_world import MJXWorld  # noqa: E402
 from kpservo.sim.tshape import TShapeConfig, TShapeWorld  # noqa: E402
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+from kpservo.timing import median_time  # noqa: E402
 
 
 def bench_mjx(world: MJXWorld, batch: int, steps: int, repeats: int) -> float:
@@ -62,7 +54,7 @@ def bench_mjx(world: MJXWorld, batch: int, steps: int, repeats: int) -> float:
     def once():
         jax.block_until_ready(run(state))
 
-    return _median_time(once, repeats) / steps
+    return median_time(once, repeats, warmup=0)[0] / steps
 
 
 def bench_cpu_loop(config: TShapeConfig, worlds: int, steps: int, repeats: int) -> float:
@@ -82,7 +74,7 @@ def bench_cpu_loop(config: TShapeConfig, worlds: int, steps: int, repeats: int) 
                     mujoco.mj_step(model, d)
 
     once()
-    return _median_time(once, repeats) / (steps * worlds)
+    return median_time(once, repeats, warmup=0)[0] / (steps * worlds)
 
 
 def bench_render(config: TShapeConfig, frames: int) -> dict:

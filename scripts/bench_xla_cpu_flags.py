@@ -24,7 +24,6 @@ import os
 import platform
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 SETTINGS = {"fusion_emitters": "true", "legacy_emitters": "false"}
@@ -43,6 +42,7 @@ def _child(repeats: int) -> dict:
     from kpservo.identify.segment import SegmentConfig
     from kpservo.sim.chain import arm_rrr
     from kpservo.sim.chain_tracks import chain_tracks
+    from kpservo.timing import median_time
 
     warnings.filterwarnings("ignore", category=RuntimeWarning)
     T, N, H = 120, 300, 128
@@ -59,21 +59,12 @@ def _child(repeats: int) -> dict:
 
         return jax.vmap(one)(keys, Q, valid)
 
-    def median(fn, n):
-        fn()
-        times = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return float(np.median(times)), times
-
     args = (keys, jnp.asarray(Q), jnp.asarray(valid))
-    ransac_s, _ = median(lambda: jax.block_until_ready(fit(*args)), 4 * repeats)
+    ransac_s, _ = median_time(lambda: jax.block_until_ready(fit(*args)), 4 * repeats)
     res = fit(*args)
     tr = chain_tracks(arm_rrr(), 0, points_per_link=100, depth_sigma_rel=0.01)
     cfg = ArticulatedConfig(segment=SegmentConfig(depth_sigma_rel=0.01), dt_s=tr.dt_s)
-    ident_s, ident_times = median(
+    ident_s, ident_times = median_time(
         lambda: identify_articulated(tr.P, tr.visible, tr.U, cfg), repeats
     )
     st = score_structure(identify_articulated(tr.P, tr.visible, tr.U, cfg), tr)
