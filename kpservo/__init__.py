@@ -15,7 +15,23 @@ _os.environ.setdefault("MUJOCO_GL", "egl")
 # frames x 128 hypotheses; the engine's step at B = 1: 870 -> 1,860 steps/s; identification
 # of a three-link chain: 5.3 -> 3.2 s; docs/architecture.md, "XLA:CPU flags"). Read when the
 # first backend starts, so it must be set before any JAX computation; CPU only (GPU untouched).
-if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
+# An XLA that does not know a flag aborts the process at start, so the flag is only added for
+# the jaxlib line it was measured on (0.10; the GPU image's jaxlib 0.11.2 rejects it).
+
+
+def _jaxlib_knows_cpu_emitter_flag() -> bool:
+    from importlib import metadata
+
+    try:
+        return metadata.version("jaxlib").startswith("0.10.")
+    except metadata.PackageNotFoundError:
+        return False
+
+
+if (
+    "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", "")
+    and _jaxlib_knows_cpu_emitter_flag()
+):
     _os.environ["XLA_FLAGS"] = (
         _os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
     ).strip()

@@ -135,6 +135,8 @@ def run_case(case: str, repeats: int) -> dict:
             busy[name] = (n + 1, tot + us)
         top = sorted(busy.items(), key=lambda kv: -kv[1][1])[:15]
         out["top"] = [[name[:80], n, round(us, 1)] for name, (n, us) in top]
+        many = sorted(busy.items(), key=lambda kv: -kv[1][0])[:40]  # the most launched
+        out["most_launched"] = [[name[:80], n, round(us, 1)] for name, (n, us) in many]
     return out
 
 
@@ -144,6 +146,8 @@ def _config_fields(pairs, config_type) -> dict:
     for kv in pairs:
         k, v = kv.split("=")
         kind_ = type(getattr(config_type, k))
+        if kind_ is type(None):  # an optional switch (None: follows another field)
+            kind_ = bool
         extra[k] = bool(int(v)) if kind_ is bool else kind_(v)
     return extra
 

@@ -46,3 +46,17 @@ def test_flag_reaches_the_backend():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True)  # fmt: skip
     assert out.stdout.strip() == "12.0"
+
+
+@pytest.mark.parametrize(
+    ("version", "known"), [("0.10.2", True), ("0.10.0", True), ("0.11.2", False), ("1.0.0", False)]
+)
+def test_the_flag_is_added_only_for_the_jaxlib_that_knows_it(monkeypatch, version, known):
+    # jaxlib 0.11.2 (the GPU machines' image) aborts at start on the flag: "Unknown flag in
+    # XLA_FLAGS: --xla_cpu_use_fusion_emitters=false"
+    from importlib import metadata
+
+    import kpservo
+
+    monkeypatch.setattr(metadata, "version", lambda name: version)
+    assert kpservo._jaxlib_knows_cpu_emitter_flag() is known

@@ -24,6 +24,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from kpservo.batch.exported import ExportStore, FlatProgram, export_dir, program_key
 from kpservo.batch.kernels import WorldKernels
 from kpservo.batch.params import EngineConfig, SweepParams, make_params
 from kpservo.batch.state import IdentResult, ServoCarry, ServoMetrics, ServoProblem, metrics_dict
@@ -193,9 +194,19 @@ class Engine:
 
         ident_jit = self._batched("identify", self.kernels.identify, 2)
         servo_jit = self._servo_jit()
-        ident_shape = jax.eval_shape(ident_jit, k_ident, params)
         if parallel is None:
             parallel = self.devices[0].platform != "cpu"
+        store_dir = export_dir()
+        if store_dir is not None and self.num_devices == 1:
+            try:
+                return self._compile_run_exported(
+                    ExportStore(store_dir), ident_jit, servo_jit, k_ident, k_servo, params, parallel
+                )
+            except Exception as err:  # export is a speed-up only: compile as without it
+                warnings.warn(
+                    f"exported programs unavailable ({err}); tracing instead", stacklevel=2
+                )
+        ident_shape = jax.eval_shape(ident_jit, k_ident, params)
         if not parallel:
             return (ident_jit.lower(k_ident, params).compile(),
                     servo_jit.lower(k_servo, ident_shape, params).compile())  # fmt: skip
@@ -203,6 +214,32 @@ class Engine:
             a = pool.submit(lambda: ident_jit.lower(k_ident, params).compile())
             b = pool.submit(lambda: servo_jit.lower(k_servo, ident_shape, params).compile())
             return a.result(), b.result()
+
+    def _compile_run_exported(
+        self, store, ident_jit, servo_jit, k_ident, k_servo, params, parallel
+    ):
+        """``compile_run`` through the export store (``kpservo.batch.exported``): each program is
+        read back when this config, these shapes and these sources exported it before."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        # A device's platform says "gpu" where export's lowering platform is "cuda"/"rocm": the
+        # default backend's lowering platform unless the engine runs elsewhere (the CPU).
+        dev = self.devices[0].platform
+        platform = None if dev == jax.default_backend() else dev
+        static = repr(self.config)
+        ident_args = (k_ident, params)
+        key = program_key("identify", static, ident_args, self.devices)
+        lo_i, ident_shape, tree_i, out_i, hit_i = store.lower(key, ident_jit, ident_args, platform)
+        servo_args = (k_servo, ident_shape, params)
+        key = program_key("servo", static, servo_args, self.devices)
+        lo_s, _, tree_s, out_s, hit_s = store.lower(key, servo_jit, servo_args, platform)
+        if parallel:
+            with ThreadPoolExecutor(2) as pool:
+                a, b = pool.submit(lo_i.compile), pool.submit(lo_s.compile)
+                c_i, c_s = a.result(), b.result()
+        else:
+            c_i, c_s = lo_i.compile(), lo_s.compile()
+        return FlatProgram(c_i, tree_i, out_i, hit_i), FlatProgram(c_s, tree_s, out_s, hit_s)
 
     # ---- benchmark path: init, donated fixed-length chunks, metrics -------------------------
 

@@ -169,6 +169,7 @@ class WorldKernels:
             lo_iterations=cfg.ransac_lo_iterations, min_inliers=cfg.ransac_min_inliers,
             noise=noise, iterations=cfg.reprojection_iterations,
             inlier_px=cfg.reprojection_inlier_px, scoring=cfg.scoring, unroll=cfg.unroll,
+            unroll_lm=cfg.unroll_lm, lm_pass=cfg.lm_pass,
         )  # fmt: skip
         return res.pose, res.ok, res.num_inliers
 

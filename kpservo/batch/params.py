@@ -94,6 +94,12 @@ class EngineConfig:
     # The fixed-count loops inside a step (RANSAC's refits, the LM steps) written out (True) or
     # kept as loops of known trip count (False): fewer kernels against a larger program.
     unroll: bool = False
+    # The reprojection fit's LM steps alone written out (None: as ``unroll``): each LM step is
+    # then a few fused kernels instead of a loop body's ~15 launches and predicate copies.
+    unroll_lm: bool | None = None
+    # The LM pass over the points (geometry.reprojection.refine_pose_reprojection): "fused"
+    # (one reduction fusion) or "materialized" (per-point factors written out first).
+    lm_pass: str = "fused"
 
     def __post_init__(self) -> None:
         def bad(name, why):
@@ -116,6 +122,8 @@ class EngineConfig:
             bad("tol_t_m", "tolerances must be positive")
         if self.estimator not in ("reprojection", "ku"):
             bad("estimator", "must be 'reprojection' or 'ku'")
+        if self.lm_pass not in ("fused", "materialized"):
+            bad("lm_pass", "must be 'fused' or 'materialized'")
         if self.reference_frames < 1 or self.reference_passes < 0:
             bad("reference_frames", "need reference_frames >= 1 and reference_passes >= 0")
         if self.scoring not in ("auto", "fused", "expanded"):

@@ -82,6 +82,9 @@ class ReprojectionResult:
     iterations: int = static_field(default=10)
 
 
+LM_PASSES = ("fused", "materialized")
+
+
 def refine_pose_reprojection(
     P_ref: jnp.ndarray,
     uv: jnp.ndarray,
@@ -95,6 +98,7 @@ def refine_pose_reprojection(
     damping: float = 1e-3,
     min_points: int = 4,
     unroll: bool = False,
+    lm_pass: str = "fused",
 ) -> ReprojectionResult:
     """Refine the pose that maps reference points into the current camera, from pixels.
 
@@ -113,6 +117,10 @@ def refine_pose_reprojection(
         min_points: fewest used correspondences for ``ok`` (4: the minimum of planar PnP).
         unroll: static; the steps written out one after another in the program (no loop:
             more to compile, fewer kernels on GPU) instead of a loop of known trip count.
+        lm_pass: static; how a step's pass over the points is laid out: ``"fused"``, one
+            reduction fusion computing every point's terms inside it (XLA recomputes them for
+            each of the 27 sums), or ``"materialized"``, the 11 per-point factors written out
+            first (an optimisation barrier) and the 27 sums taken from them.
 
     Returns:
         ReprojectionResult; finite on every input (the first start where nothing is usable).
@@ -123,6 +131,8 @@ def refine_pose_reprojection(
         raise ValueError(
             f"P_ref must be (N, 3), uv (N, 2), z (N,); got {P_ref.shape}, {uv.shape}, {z.shape}"
         )
+    if lm_pass not in LM_PASSES:
+        raise ValueError(f"lm_pass must be one of {LM_PASSES}, got {lm_pass!r}")
     valid = jnp.asarray(valid)
     if valid.shape != (n,):
         raise ValueError(f"valid must be ({n},), got {valid.shape}")
@@ -185,6 +195,11 @@ def refine_pose_reprojection(
         au, bu = a * inv_px * fx * inv_z, -a * inv_px * fx * X[:, 0] * inv_z * inv_z
         av, bv = a * inv_px * fy * inv_z, -a * inv_px * fy * X[:, 1] * inv_z * inv_z
         gz = a * inv_sz
+        if lm_pass == "materialized":
+            factors = jax.lax.optimization_barrier(
+                jnp.stack([y0, y1, y2, au, bu, av, bv, gz, ru, rv, rz])
+            )
+            y0, y1, y2, au, bu, av, bv, gz, ru, rv, rz = factors
         # J rows [(y × g); g] for g = (au, 0, bu), (0, av, bv), (0, 0, gz); None = 0.
         rows = (
             ((y1 * bu, y2 * au - y0 * bu, -y1 * au, au, None, bu), ru),
@@ -327,6 +342,8 @@ def estimate_pose_reprojection(
     require_depth: bool = True,
     scoring: str = "auto",
     unroll: bool = False,
+    unroll_lm: bool | None = None,
+    lm_pass: str = "fused",
     prior_adapt: float | jnp.ndarray | None = None,
     prior_adapt_center: str = "abs",
     prior_probe_rel: float | jnp.ndarray = 0.0,
@@ -359,6 +376,9 @@ def estimate_pose_reprojection(
         inlier_px: reprojection residual below which a correspondence is an inlier, pixels.
         scoring: RANSAC-KU's hypothesis scoring (``ransac.score_hypotheses``), static.
         unroll: static; the fixed-count loops (RANSAC's refits, the LM steps) written out.
+        unroll_lm: static; the LM steps alone written out (None: as ``unroll``).
+        lm_pass: static; the layout of the LM's pass over the points
+            (``refine_pose_reprojection``).
         prior_adapt: None (static: off) or a value; > 0: the last fit's prior σ/z is
             max(the rule's σ, prior_adapt × ``depth_prior.robust_scale`` of the relative
             depth residuals at the inliers): a frame whose depth disagrees with its pixels
@@ -434,7 +454,10 @@ def estimate_pose_reprojection(
         noise.depth_sigma_rel,
     )  # fmt: skip
     noise = ReprojectionNoise(noise.sigma_px, sigma_rel.astype(dtype), noise.huber_px)
-    fit = dict(noise=noise, iterations=iterations, min_points=4, unroll=unroll)
+    unroll_lm = unroll if unroll_lm is None else unroll_lm
+    fit = dict(
+        noise=noise, iterations=iterations, min_points=4, unroll=bool(unroll_lm), lm_pass=lm_pass
+    )
     r1 = refine_pose_reprojection(Pc, uvc, zc, use1, intr, starts, **fit)
 
     def residual_px(T: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:

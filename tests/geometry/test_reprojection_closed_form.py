@@ -121,3 +121,31 @@ def test_unrolled_and_looped_steps_agree():
     )  # fmt: skip
     np.testing.assert_allclose(b.pose.R, a.pose.R, atol=2e-6)
     np.testing.assert_allclose(b.pose.t, a.pose.t, atol=2e-6)
+
+
+def test_the_estimator_with_its_lm_steps_written_out_agrees_with_the_loops():
+    P, uv, z, valid, _ = _problem(5)
+    args = [jnp.asarray(x, jnp.float32) for x in (P, uv, z)]
+    call = lambda **kw: reprojection.estimate_pose_reprojection(
+        jax.random.key(0), *args, jnp.asarray(valid), jnp.asarray(INTR, jnp.float32),
+        num_hypotheses=64, **kw,
+    )  # fmt: skip
+    a, b = call(), call(unroll_lm=True)
+    assert bool(a.ok) and bool(b.ok)
+    np.testing.assert_array_equal(np.asarray(b.inliers), np.asarray(a.inliers))
+    np.testing.assert_allclose(b.pose.R, a.pose.R, atol=2e-6)
+    np.testing.assert_allclose(b.pose.t, a.pose.t, atol=2e-6)
+
+
+def test_the_materialized_pass_gives_the_fused_fit():
+    P, uv, z, valid, start = _problem(12)
+    args = tuple(jnp.asarray(x, jnp.float32) for x in (P, uv, z))
+    fit = lambda lm_pass: reprojection.refine_pose_reprojection(
+        *args, valid, jnp.asarray(INTR, jnp.float32), _starts(start, jnp.float32),
+        iterations=6, lm_pass=lm_pass,
+    )  # fmt: skip
+    a, b = fit("fused"), fit("materialized")
+    np.testing.assert_allclose(b.pose.R, a.pose.R, atol=2e-6)
+    np.testing.assert_allclose(b.pose.t, a.pose.t, atol=2e-6)
+    with pytest.raises(ValueError, match="lm_pass"):
+        fit("other")

@@ -59,6 +59,10 @@ def enable_compilation_cache(path: str | None = "~/.cache/kpservo/jax") -> None:
     os.makedirs(p, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", p)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # The engine's exported programs beside it, so that a warm job skips tracing too.
+    from kpservo.batch.exported import set_export_dir
+
+    set_export_dir(os.path.join(p, "exported"))
 
 
 def _stack_params(per_cell: list, worlds: int):

@@ -1,0 +1,2 @@
+- ablation=paper
+- jax_cache_dir=/tmp/kpservo_gpu_figures_cache_5386
