@@ -103,6 +103,10 @@ def test_static_axes_reach_the_engine_config():
     assert cfg.num_keypoints == 40 and cfg.world.tilt_deg == 12.0
     assert cfg.num_hypotheses == conf.engine.num_hypotheses
     assert cfg.world.fovy_deg == 35.0 and cfg.world.hinge_range_deg == 120.0
+    assert not cfg.unroll_lm and cfg.lm_pass == "fused"
+    layout = ablation.EngineConf(unroll_lm=True, lm_pass="materialized")
+    cfg = ablation.engine_config(dataclasses.replace(conf, engine=layout))
+    assert cfg.unroll_lm and cfg.lm_pass == "materialized"
 
 
 def test_cell_profile_scales_and_overrides():

@@ -66,6 +66,10 @@ class EngineConf:
     tol_r_deg: float = _E.tol_r_deg  # success: true final rotation error, degrees
     hold_steps: int = _E.hold_steps  # PD: in-tolerance steps before it stops
     derivative_alpha: float = _E.derivative_alpha  # PD derivative low-pass
+    # program layout, same results (docs/engine_speed.md): the LM steps written out (fewer GPU
+    # kernels at B = 1, longer compile), the LM point pass "fused" or "materialized"
+    unroll_lm: bool = False
+    lm_pass: str = _E.lm_pass
 
 
 @dataclasses.dataclass
@@ -203,6 +207,8 @@ def engine_config(conf: AblateConf, cell: dict[str, Any] | None = None):
         tol_r_deg=e.tol_r_deg,
         hold_steps=e.hold_steps,
         derivative_alpha=e.derivative_alpha,
+        unroll_lm=e.unroll_lm,
+        lm_pass=e.lm_pass,
     )
 
 
