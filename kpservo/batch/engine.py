@@ -190,8 +190,6 @@ class Engine:
         accelerator, not on the CPU) compiles the two in two threads; on the CPU the compiles
         compete with the program's own threads and sequential was faster (118 s against 182 s
         for the small ablation on 2 cores)."""
-        from concurrent.futures import ThreadPoolExecutor
-
         ident_jit = self._batched("identify", self.kernels.identify, 2)
         servo_jit = self._servo_jit()
         if parallel is None:
@@ -207,21 +205,15 @@ class Engine:
                     f"exported programs unavailable ({err}); tracing instead", stacklevel=2
                 )
         ident_shape = jax.eval_shape(ident_jit, k_ident, params)
-        if not parallel:
-            return (ident_jit.lower(k_ident, params).compile(),
-                    servo_jit.lower(k_servo, ident_shape, params).compile())  # fmt: skip
-        with ThreadPoolExecutor(2) as pool:
-            a = pool.submit(lambda: ident_jit.lower(k_ident, params).compile())
-            b = pool.submit(lambda: servo_jit.lower(k_servo, ident_shape, params).compile())
-            return a.result(), b.result()
+        lowered_ident = ident_jit.lower(k_ident, params)
+        lowered_servo = servo_jit.lower(k_servo, ident_shape, params)
+        return _compile_pair(lowered_ident, lowered_servo, parallel)
 
     def _compile_run_exported(
         self, store, ident_jit, servo_jit, k_ident, k_servo, params, parallel
     ):
         """``compile_run`` through the export store (``kpservo.batch.exported``): each program is
         read back when this config, these shapes and these sources exported it before."""
-        from concurrent.futures import ThreadPoolExecutor
-
         # A device's platform says "gpu" where export's lowering platform is "cuda"/"rocm": the
         # default backend's lowering platform unless the engine runs elsewhere (the CPU).
         dev = self.devices[0].platform
@@ -229,17 +221,13 @@ class Engine:
         static = repr(self.config)
         ident_args = (k_ident, params)
         key = program_key("identify", static, ident_args, self.devices)
-        lo_i, ident_shape, tree_i, out_i, hit_i = store.lower(key, ident_jit, ident_args, platform)
+        lo_i, ident_shape, hit_i = store.lower(key, ident_jit, ident_args, platform)
         servo_args = (k_servo, ident_shape, params)
         key = program_key("servo", static, servo_args, self.devices)
-        lo_s, _, tree_s, out_s, hit_s = store.lower(key, servo_jit, servo_args, platform)
-        if parallel:
-            with ThreadPoolExecutor(2) as pool:
-                a, b = pool.submit(lo_i.compile), pool.submit(lo_s.compile)
-                c_i, c_s = a.result(), b.result()
-        else:
-            c_i, c_s = lo_i.compile(), lo_s.compile()
-        return FlatProgram(c_i, tree_i, out_i, hit_i), FlatProgram(c_s, tree_s, out_s, hit_s)
+        lo_s, servo_shape, hit_s = store.lower(key, servo_jit, servo_args, platform)
+        c_i, c_s = _compile_pair(lo_i, lo_s, parallel)
+        return (FlatProgram(c_i, ident_args, ident_shape, hit_i),
+                FlatProgram(c_s, servo_args, servo_shape, hit_s))  # fmt: skip
 
     # ---- benchmark path: init, donated fixed-length chunks, metrics -------------------------
 
@@ -262,6 +250,18 @@ class Engine:
     def finish(self, problem: ServoProblem, carry: ServoCarry) -> ServoMetrics:
         """Per-world ServoMetrics from a carry (batched)."""
         return self._batched("finish", self.kernels.finish, 2)(problem, carry)
+
+
+def _compile_pair(a, b, parallel: bool):
+    """Compile two lowered programs -> (compiled a, compiled b), in two threads if
+    ``parallel`` (XLA compiles one program on mostly one thread)."""
+    if not parallel:
+        return a.compile(), b.compile()
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        fa, fb = pool.submit(a.compile), pool.submit(b.compile)
+        return fa.result(), fb.result()
 
 
 def make_engine(

@@ -58,13 +58,6 @@ def source_digest() -> str:
     return h.hexdigest()
 
 
-def _aval_text(x) -> str:
-    dtype = x.dtype
-    if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-        dtype = f"key<{jax.random.key_impl(x) if isinstance(x, jax.Array) else dtype}>"
-    return f"{tuple(x.shape)}:{dtype}"
-
-
 def program_key(name: str, static: str, args, devices) -> str:
     """The store key of program ``name`` with static config text ``static`` on ``args``."""
     import jaxlib
@@ -79,7 +72,8 @@ def program_key(name: str, static: str, args, devices) -> str:
         name,
         static,
         str(tree),
-        ";".join(_aval_text(x) for x in leaves),
+        # a key array's dtype text names its implementation (key<fry>, key<rbg>)
+        ";".join(f"{tuple(x.shape)}:{x.dtype}" for x in leaves),
         f"{dev.platform} {getattr(dev, 'device_kind', '')} x{len(devices)}",
         os.environ.get("XLA_FLAGS", ""),
     ]
@@ -119,8 +113,8 @@ class ExportStore:
         export -> (lowered, output shapes as a pytree of ShapeDtypeStruct, loaded: bool).
 
         ``platform``: the lowering platform (``"cpu"``, ``"cuda"``, ...; None: the default
-        backend's). Compile the lowered program with ``.compile()``; the compiled callable
-        takes and returns flat leaf lists (``FlatProgram`` wraps it back into pytrees)."""
+        backend's). The lowered program takes and returns flat leaf lists: compile it and
+        wrap it in ``FlatProgram`` to call it with pytrees."""
         leaves, in_tree = jax.tree_util.tree_flatten(args)
         found = self._load(key)
         if found is None:
@@ -138,25 +132,22 @@ class ExportStore:
             exp = jax.export.export(jax.jit(flat), platforms=platforms)(*specs)
             out_tree = trees[0]
             self._save(key, exp, out_tree)
-            loaded = False
         else:
             exp, out_tree = found
-            loaded = True
         lowered = jax.jit(exp.call).lower(*leaves)
         outs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.out_avals]
-        return lowered, jax.tree_util.tree_unflatten(out_tree, outs), in_tree, out_tree, loaded
+        return lowered, jax.tree_util.tree_unflatten(out_tree, outs), found is not None
 
 
 class FlatProgram:
-    """A compiled flat-leaf program called with and returning pytrees."""
+    """A compiled flat-leaf program (``ExportStore.lower``) called with the pytree inputs it
+    was lowered for (``args``, concrete or abstract) and returning its pytree outputs
+    (``out_shape``)."""
 
-    def __init__(self, compiled, in_tree, out_tree, loaded: bool):
-        self.compiled, self.in_tree, self.out_tree, self.loaded = (
-            compiled,
-            in_tree,
-            out_tree,
-            loaded,
-        )
+    def __init__(self, compiled, args, out_shape, loaded: bool):
+        self.compiled, self.loaded = compiled, loaded
+        self.in_tree = jax.tree_util.tree_structure(args)
+        self.out_tree = jax.tree_util.tree_structure(out_shape)
 
     def __call__(self, *args):
         leaves, tree = jax.tree_util.tree_flatten(args)

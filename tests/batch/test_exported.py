@@ -23,8 +23,8 @@ def _args(n=5):
 
 
 def _compile(store, args, key="k"):
-    lowered, out_shape, in_tree, out_tree, loaded = store.lower(key, jax.jit(_fn), args, "cpu")
-    return FlatProgram(lowered.compile(), in_tree, out_tree, loaded), out_shape
+    lowered, out_shape, loaded = store.lower(key, jax.jit(_fn), args, "cpu")
+    return FlatProgram(lowered.compile(), args, out_shape, loaded), out_shape
 
 
 def test_a_stored_program_is_read_back_and_gives_the_same_results(tmp_path):
